@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from aqm_common.jsonutil import to_jsonable
 
@@ -215,8 +215,26 @@ def pie_equivalent_pi(alpha: float, beta: float, t_update: float, C: float,
     return beta / (s * C), alpha / (s * t_update * C)
 
 
+class _LawSettings:
+    """A design whose controller values are ``law``, ``C`` and the law's own ``<law>.<field>``.
+
+    Subclasses (frozen dataclasses) name the law in :attr:`LAW` and the fields that
+    are its parameters in :attr:`LAW_PARAMETERS`; their other fields describe the design.
+    """
+
+    LAW: ClassVar[str]
+    LAW_PARAMETERS: ClassVar[tuple[str, ...]]
+
+    def controller_values(self) -> dict[str, Any]:
+        return {"law": self.LAW, "C": self.C,
+                **{f"{self.LAW}.{name}": getattr(self, name) for name in self.LAW_PARAMETERS}}
+
+    def to_dict(self) -> dict:
+        return to_jsonable(asdict(self))
+
+
 @dataclass(frozen=True)
-class PIEDesign:
+class PIEDesign(_LawSettings):
     """PIE's parameters for one network.
 
     Units: alpha, beta [1/s]; target (QDELAY_REF) and t_update [s]; C the
@@ -235,12 +253,8 @@ class PIEDesign:
     ki: float
     rule: str
 
-    def controller_values(self) -> dict[str, Any]:
-        return {"law": "pie", "C": self.C, "pie.alpha": self.alpha, "pie.beta": self.beta,
-                "pie.target": self.target, "pie.t_update": self.t_update}
-
-    def to_dict(self) -> dict:
-        return to_jsonable(asdict(self))
+    LAW = "pie"
+    LAW_PARAMETERS = ("alpha", "beta", "target", "t_update")
 
 
 def _pie(alpha, beta, N, C, Tp, q0, t_update, rule) -> PIEDesign:
@@ -276,7 +290,7 @@ def pie_tuned(N, C, Tp, q0, kp: float, ki: float, *, t_update: float | None = No
 
 
 @dataclass(frozen=True)
-class REDDesign:
+class REDDesign(_LawSettings):
     """RED's parameters for one network: thresholds [packets], max_p, w_q, gentle; p0 the operating point."""
 
     min_th: float
@@ -287,12 +301,8 @@ class REDDesign:
     C: float
     p0: float
 
-    def controller_values(self) -> dict[str, Any]:
-        return {"law": "red", "C": self.C, "red.min_th": self.min_th, "red.max_th": self.max_th,
-                "red.max_p": self.max_p, "red.w_q": self.w_q, "red.gentle": self.gentle}
-
-    def to_dict(self) -> dict:
-        return to_jsonable(asdict(self))
+    LAW = "red"
+    LAW_PARAMETERS = ("min_th", "max_th", "max_p", "w_q", "gentle")
 
 
 def red_for_network(N, C, Tp, q0, *, w_q: float = 0.002, gentle: bool = True) -> REDDesign:
