@@ -22,7 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from aqm_common.interfaces import CONTROLLER_NODE, PLANT_NODE, TUNER_NODE
 from aqm_common.jsonutil import dumps
@@ -34,15 +34,36 @@ from aqm_plant.params import MODELS
 
 SCENARIO_CASES = {"paper_robustness": "paper_robustness.yaml"}
 
-#: flags that set one node parameter: flag -> (node, parameter); the value is read as
-#: ``--set node.parameter=VALUE`` (and ``-p parameter:=VALUE``) reads it
+
+class ParameterFlag(NamedTuple):
+    """A flag that sets one node parameter: its value is read as ``--set node.name=VALUE``
+    (and ``-p name:=VALUE``) reads it; ``{param}`` in ``help`` stands for ``node.name``."""
+
+    node: str
+    name: str
+    metavar: str
+    help: str
+
+
+#: the flags of both verbs that set one node parameter
 PARAMETER_FLAGS = {
-    "--duration": (PLANT_NODE, "duration"),
-    "--scenario": (PLANT_NODE, "scenario"),
-    "--model": (PLANT_NODE, "model"),
-    "--law": (CONTROLLER_NODE, "law"),
-    "--seed": (PLANT_NODE, "seed"),
-    "--real-time-factor": (PLANT_NODE, "real_time_factor"),
+    "--duration": ParameterFlag(PLANT_NODE, "duration", "S", "simulated seconds ({param})"),
+    "--scenario": ParameterFlag(
+        PLANT_NODE, "scenario", "NAME",
+        "plant scenario (constant | steps | paper_robustness); 'paper_robustness' without --config "
+        "runs the paper's robustness case, config/paper_robustness.yaml"),
+    "--model": ParameterFlag(
+        PLANT_NODE, "model", "NAME",
+        f"plant model: {' | '.join(MODELS)} ({{param}}; packet = ns-3, installed on first use)"),
+    "--law": ParameterFlag(CONTROLLER_NODE, "law", "NAME",
+                           "control law: pid | pi_hollot | pie | red ({param})"),
+    "--seed": ParameterFlag(PLANT_NODE, "seed", "INT", "random seed ({param})"),
+}
+#: ``aqm run``'s own
+RUN_PARAMETER_FLAGS = {
+    "--real-time-factor": ParameterFlag(
+        PLANT_NODE, "real_time_factor", "K",
+        "0 = lockstep (default: as in the config), 1 = wall clock, K > 1 = K times faster ({param})"),
 }
 #: the retune event's values: flag -> the tuner's parameter
 RETUNE_FLAGS = {"--N": "N", "--C": "C", "--Tp": "Tp"}
@@ -52,6 +73,11 @@ def _dest(flag: str) -> str:
     return flag.lstrip("-").replace("-", "_")
 
 
+def _add_parameter_flags(p: argparse.ArgumentParser, flags: dict[str, ParameterFlag]) -> None:
+    for flag, f in flags.items():
+        p.add_argument(flag, metavar=f.metavar, help=f.help.format(param=f"{f.node}.{f.name}"))
+
+
 def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     p.add_argument("--config", metavar="FILE",
                    help="stack parameter file (default: config/paper_example.yaml; a bare name "
@@ -59,15 +85,7 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NODE.PARAM=VALUE",
                    help="override one parameter, e.g. --set aqm_plant.N=45 (repeatable; the value "
                         "read as ROS reads -p PARAM:=VALUE)")
-    p.add_argument("--duration", metavar="S", help="simulated seconds (aqm_plant.duration)")
-    p.add_argument("--scenario", metavar="NAME",
-                   help="plant scenario (constant | steps | paper_robustness); 'paper_robustness' "
-                        "without --config runs the paper's robustness case, config/paper_robustness.yaml")
-    p.add_argument("--model", metavar="NAME", help=f"plant model: {' | '.join(MODELS)} (aqm_plant.model; "
-                                                   "packet = ns-3, installed on first use)")
-    p.add_argument("--law", metavar="NAME", help="control law: pid | pi_hollot | pie | red "
-                                                 "(aqm_pid_controller.law)")
-    p.add_argument("--seed", metavar="INT", help="random seed (aqm_plant.seed)")
+    _add_parameter_flags(p, PARAMETER_FLAGS)
     p.add_argument("--out", metavar="DIR", help="output directory (default: results/<verb>-<time>)")
     p.add_argument("--no-plot", action="store_true", help="do not write plots")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
@@ -81,9 +99,7 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
         p.add_argument("--no-tune", action="store_true",
                        help="use the controller's gains from the config instead of the tuner's design")
     else:
-        p.add_argument("--real-time-factor", metavar="K",
-                       help="0 = lockstep (default: as in the config), 1 = wall clock, K > 1 = K times "
-                            "faster (aqm_plant.real_time_factor)")
+        _add_parameter_flags(p, RUN_PARAMETER_FLAGS)
         p.add_argument("--domain-id", metavar="ID", help="ROS_DOMAIN_ID (default: random)")
         p.add_argument("--share-network", action="store_true",
                        help="stay in this network namespace (default: a private loopback-only one "
@@ -95,10 +111,10 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
 def _overrides(args) -> list[tuple[str, str]]:
     """(origin, ``node.param=value``) for every ``--set`` and every parameter flag."""
     out = [(f"--set {shown(text)}", text) for text in args.set]
-    for flag, (node, name) in PARAMETER_FLAGS.items():
+    for flag, f in {**PARAMETER_FLAGS, **RUN_PARAMETER_FLAGS}.items():
         raw = getattr(args, _dest(flag), None)
         if raw is not None:
-            out.append((f"{flag} {shown(raw)}", f"{node}.{name}={raw}"))
+            out.append((f"{flag} {shown(raw)}", f"{f.node}.{f.name}={raw}"))
     return out
 
 
