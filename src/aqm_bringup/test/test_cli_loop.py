@@ -30,6 +30,15 @@ def aqm(argv):
     return rc, out.getvalue(), err.getvalue()
 
 
+def _refused(rc, out, err, text):
+    """A refusal: exit 2, nothing on stdout, one ``error:`` line on stderr containing ``text``."""
+    assert rc == 2, (rc, out, err)
+    assert out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert text in lines[0], err
+
+
 class StartRecorder:
     """Stands in for what ``aqm run`` does after its checks: re-exec, start the stack."""
 
@@ -114,14 +123,6 @@ REFUSED_RUN = [
     (["--domain-id", "1.5"], "--domain-id = 1.5 is not an integer"),
     (["--domain-id", "x"], "--domain-id = 'x' is not a number"),
 ]
-
-
-def _refused(rc, out, err, text):
-    assert rc == 2, (rc, out, err)
-    assert out == ""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert text in lines[0], err
 
 
 @pytest.mark.parametrize("args, text", REFUSED)
