@@ -42,7 +42,8 @@ def test_design_does_not_import_matplotlib_or_scipy():
     assert "MODULES False False" in p.stderr
 
 
-@pytest.mark.parametrize("args, text", [
+# (arguments, a text the refusal on stderr must contain)
+REFUSED = [
     (["design", "--N", "-3"], "N = -3.0 is out of range: must be > 0"),
     (["design", "--Tp", "abc"], "Tp = 'abc' is not a number: must be >= 0"),
     (["design", "--sample-period", "-0.01"], "sample_period = -0.01 is out of range"),
@@ -54,7 +55,9 @@ def test_design_does_not_import_matplotlib_or_scipy():
     (["design", "--coefficients", "foo"], "invalid choice: 'foo'"),
     (["evaluate", "--r0", "1", "--r1", "2"], "--r2"),
     (["region", "--N", "40:60"], "N = '40:60' is not a number"),
-    # issue 9, defect 4: each of these was a traceback
+]
+# issue 9, defect 4: each of these was a traceback
+WERE_TRACEBACKS = [
     (["design", "--N", "1e308"], "no TCP equilibrium for N = 1e+308"),
     (["design", "--C", "1e308"], "W0 = R0 C / N = 4e+305 packets is out of range: must be in "
                                  "[sqrt(2), 100] packets"),
@@ -71,7 +74,9 @@ def test_design_does_not_import_matplotlib_or_scipy():
      "--plot /nonexistent/x.png: cannot write: the directory /nonexistent does not exist"),
     (["plot", "--out", "/proc/x"], "--out /proc/x: cannot create the directory"),
     (["plot", "--points", "1"], "--points 1 is out of range: must be in [2, 400]"),
-    # issue 9, defect 3: inputs a design would choke on name the design domain
+]
+# issue 9, defect 3: inputs a design would choke on name the design domain
+OUTSIDE_THE_DESIGN_DOMAIN = [
     (["design", "--Tp", "1000"], "R0 = q0/C + Tp = 1000.33 s is out of range: must be in "
                                  "[0.01, 10] s, the design domain"),
     (["design", "--q0", "1e4"], "R0 = q0/C + Tp = 33.5333 s is out of range: must be in "
@@ -81,11 +86,16 @@ def test_design_does_not_import_matplotlib_or_scipy():
     (["design", "--sample-period", "1e-6"], "sample_period = 1e-06 s is out of range: must be 0 "
                                             "(continuous PID) or in [0.0001, R0 = 0.533333] s"),
     (["design", "--latency", "11"], "latency = 11.0 is out of range: must be in [0, 10]"),
-    # a box of networks: every vertex is checked
+]
+# a box of networks: every vertex is checked
+BOX_VERTICES = [
     (["design", "--N", "0.01:60"], "W0 = R0 C / N = 16000 packets is out of range"),
     (["design", "--Tp", "0.1:20"], "R0 = q0/C + Tp = 20.3333 s is out of range"),
     (["plot", "--N", "1e308"], "no TCP equilibrium for N = 1e+308"),
-])
+]
+
+
+@pytest.mark.parametrize("args, text", REFUSED + WERE_TRACEBACKS + OUTSIDE_THE_DESIGN_DOMAIN + BOX_VERTICES)
 def test_bad_flags_are_refused_with_value_and_range(args, text):
     p = aqm(*args)
     assert p.returncode == 2, p.stderr
