@@ -84,6 +84,7 @@ def polygon_area(poly: np.ndarray) -> float:
     Returns
     -------
     float
+        The shoelace formula's area; 0 for fewer than three vertices.
     """
     if len(poly) < 3:
         return 0.0
@@ -97,10 +98,13 @@ def polygon_centroid(poly: np.ndarray) -> np.ndarray:
     Parameters
     ----------
     poly : ndarray, shape (n, 2)
+        Vertices in either orientation.
 
     Returns
     -------
     ndarray, shape (2,)
+        (x, y) of the centroid; the mean of the vertices when the area is 0
+        (fewer than three vertices, or all on one line).
     """
     A = polygon_area(poly)
     if abs(A) < 1e-300:
@@ -116,11 +120,14 @@ def is_convex(poly: np.ndarray) -> bool:
 
     Parameters
     ----------
-    poly : ndarray, shape (n, 2)
+    poly : array_like, shape (n, 2)
+        Vertices in either orientation; collinear neighbours are allowed (a turn
+        within 1e-12 of the largest edge coordinate squared counts as straight).
 
     Returns
     -------
     bool
+        False for fewer than three vertices.
     """
     poly = np.asarray(poly, dtype=float)
     if len(poly) < 3:
