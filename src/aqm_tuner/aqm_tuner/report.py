@@ -64,11 +64,13 @@ def design_table(d: Mapping[str, Any]) -> str:
     Parameters
     ----------
     d : mapping
-        ``DesignResult.to_dict()``.
+        As :func:`design_rows`; a ``seconds`` key (``DesignResult.to_dict()`` has
+        it) adds the row "design time".
 
     Returns
     -------
     str
+        One line a row: the padded label, then its text (no final newline).
     """
     rows = design_rows(d)
     if "seconds" in d:
@@ -82,11 +84,12 @@ def design_summary(d: Mapping[str, Any]) -> str:
     Parameters
     ----------
     d : mapping
-        ``DesignResult.to_dict()``.
+        As :func:`design_rows` (its gains, p0, Psi and spectral abscissa are read).
 
     Returns
     -------
     str
+        ``Kp=... Ki=... Kd=... p0=... Psi=... abscissa=.../s`` (no newline).
     """
     g = d["gains"]
     return (f"Kp={g['Kp']:.6g} Ki={g['Ki']:.6g} Kd={g['Kd']:.6g} p0={d['operating_point']['p0']:.6g} "
