@@ -166,12 +166,10 @@ def decay_truncation_frequency(model: LoopModel, r1: float, box, sigma: float) -
 
     Parameters
     ----------
-    model : LoopModel
-    r1 : float
-    box : tuple
-        ``(r2_lo, r2_hi, r0_lo, r0_hi)``.
+    model, r1, box
+        As :func:`aqm_tuner.stability.truncation_frequency`.
     sigma : float
-        [1/s].
+        The decay rate [1/s].
 
     Returns
     -------
@@ -332,6 +330,10 @@ def decay_slice(model: LoopModel, r1: float, sigma: float, box=None, *,
 class MaxDecay:
     """The largest decay rate any PID reaches for a loop (:func:`max_decay`).
 
+    A requested decay must lie below ``sigma``: the tuner's parameter check and
+    :func:`aqm_tuner.design.design` refuse one that does not, and every design
+    reports it (``DesignResult.max_decay``).
+
     Attributes
     ----------
     sigma : float
@@ -388,10 +390,17 @@ def max_decay(model: LoopModel) -> MaxDecay:
     Parameters
     ----------
     model : LoopModel
+        The loop; a digital one is taken as its continuous surrogate
+        (:meth:`~aqm_tuner.linear_model.LoopModel.characteristic_parts`).
 
     Returns
     -------
     MaxDecay
+
+    Raises
+    ------
+    ValueError
+        When the search finds no PID that stabilises the loop.
 
     Notes
     -----

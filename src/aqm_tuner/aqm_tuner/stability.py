@@ -485,6 +485,7 @@ def ideal_companion(model: LoopModel) -> LoopModel:
     Parameters
     ----------
     model : LoopModel
+        Any loop: digital, with a latency or with a derivative filter.
 
     Returns
     -------
@@ -777,6 +778,7 @@ def nyquist_counts(model: LoopModel, X, *, data: FrequencyData | None = None) ->
     ----------
     model : LoopModel
     X : array_like, shape (n, 3) or (3,)
+        Normalised gains, one point a row.
     data : FrequencyData, optional
         A precomputed grid (:class:`StabilityGuard`) whose end is beyond the
         unity-gain end of every row; computed here otherwise.
@@ -784,6 +786,7 @@ def nyquist_counts(model: LoopModel, X, *, data: FrequencyData | None = None) ->
     Returns
     -------
     ndarray of int
+        The counts; -1 where undecided.
 
     Notes
     -----
@@ -823,9 +826,7 @@ def decide_unstable(model: LoopModel, X, *, data: FrequencyData | None = None) -
 
     Parameters
     ----------
-    model : LoopModel
-    X : array_like, shape (n, 3) or (3,)
-    data : FrequencyData, optional
+    model, X, data
         As :func:`nyquist_counts`.
 
     Returns
