@@ -814,6 +814,8 @@ def slice_optimum(model: LoopModel, r1: float, evaluator: PsiEvaluator, cells=No
     Parameters
     ----------
     model : LoopModel
+        The loop whose stability (:func:`aqm_tuner.stability.decide_unstable`)
+        each start point must have.
     r1 : float
         The slice r1 = K Kp.
     evaluator : PsiEvaluator
