@@ -197,9 +197,12 @@ def simulate(config: StackConfig, *, tune: bool = True,
 
 #: the paper's nominal network (N, C, Tp, q0) and its two published PID points (Kp, Ki, Kd)
 PAPER_NOMINAL = (50.0, 300.0, 0.2, 100.0)
+#: the paper's published PID points (its section 4): Kp [1/packet], Ki [1/(packet s)], Kd [s/packet]
+PAPER_OPTIMUM = (3.845e-3, 1.48e-3, 2.091e-3)        # r1 = 3.15
+PAPER_REMARK_POINT = (1.221e-3, 1.024e-3, 2.054e-4)  # r1 = 1
 PAPER_POINTS = {
-    "paper's optimum (r1 = 3.15)": (3.845e-3, 1.48e-3, 2.091e-3),
-    "paper's remark point (r1 = 1)": (1.221e-3, 1.024e-3, 2.054e-4),
+    "paper's optimum (r1 = 3.15)": PAPER_OPTIMUM,
+    "paper's remark point (r1 = 1)": PAPER_REMARK_POINT,
 }
 
 

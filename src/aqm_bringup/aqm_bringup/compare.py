@@ -1,7 +1,7 @@
-"""``aqm compare``: the seed's comparison, with the baselines as their authors specify them.
+"""``aqm compare``: the paper's comparison, with the baselines as their authors specify them.
 
-Cases (:data:`CASES`: the seed's example and its robustness scenario, each a
-stack config in ``config/``) x controllers (:data:`ENTRIES`: the seed's
+Cases (:data:`CASES`: the paper's example and its robustness scenario, each a
+stack config in ``config/``) x controllers (:data:`ENTRIES`: the paper's
 published PID points, the tuner's designs, Hollot's PI, PIE, RED) x plant
 models (:func:`plant_models`: those this install can run) x seeds.  Two kinds
 of cells go through the sweep runner (:mod:`aqm_bringup.runner`, cached in the
@@ -12,7 +12,7 @@ output directory, local processes or a Dask cluster):
 2. a *loop* cell per (case, controller, plant, seed): :func:`aqm_bringup.loop_cells.loop_cell`.
 
 The rows (mean and spread over the seeds) are made from the cells' results;
-:mod:`aqm_bringup.compare_report` turns them into the tables, the seed's claims
+:mod:`aqm_bringup.compare_report` turns them into the tables, the paper's claims
 checked, the figures and ``docs/results.md``.
 
 New designs and plants plug in here: an :class:`Entry` names a function
@@ -37,6 +37,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from aqm_bringup.closed_loop import PAPER_NOMINAL, PAPER_OPTIMUM, PAPER_REMARK_POINT
 from aqm_common.interfaces import CONTROLLER_NODE, PLANT_NODE, TUNER_NODE
 from aqm_common.jsonutil import dumps
 from aqm_common.params import ParameterError, did_you_mean
@@ -48,11 +49,6 @@ __all__ = ["Case", "Entry", "CASES", "ENTRIES", "COLUMNS", "plant_models", "avai
 DESIGN_CELL = "aqm_bringup.compare:design_cell"
 LOOP_CELL = "aqm_bringup.loop_cells:loop_cell"
 
-#: the seed's published PID points (its section 4): Kp [1/packet], Ki [1/(packet s)], Kd [s/packet]
-PAPER_OPTIMUM = (3.845e-3, 1.48e-3, 2.091e-3)        # r1 = 3.15
-PAPER_REMARK_POINT = (1.221e-3, 1.024e-3, 2.054e-4)  # r1 = 1
-#: the network those points were designed for (N, C, Tp, q0)
-PAPER_NOMINAL = (50.0, 300.0, 0.2, 100.0)
 
 
 # ---------------------------------------------------------------------------- cases
@@ -68,11 +64,11 @@ class Case:
 
 CASES = {
     "example": Case("example", "paper_example.yaml",
-                    "the seed's example: designed for N = 50, C = 300 packets/s, Tp = 0.2 s; real "
+                    "the paper's example: designed for N = 50, C = 300 packets/s, Tp = 0.2 s; real "
                     "plant N = 40, C = 250 packets/s, Tp = 0.3 s; q0 = 100 packets; from an empty "
                     "queue", 100.0),
     "robustness": Case("robustness", "paper_robustness.yaml",
-                       "the seed's robustness scenario: N, C, Tp random signals plus pulses around "
+                       "the paper's robustness scenario: N, C, Tp random signals plus pulses around "
                        "45 flows, 250 packets/s, 0.8 s; the controller knows N = 50, C = 300 "
                        "packets/s, Tp = 0.7 s; q0 = 100 packets", 200.0),
 }
@@ -187,7 +183,7 @@ def _fixed(gains: tuple[float, float, float], text: str):
 
 
 def boundary_gains(r1: float = 3.15, r2: float = 2.2460, network=PAPER_NOMINAL, **loop) -> tuple:
-    """The seed's r1 = 3.15 slice at its optimum's r2, with r0 raised to the stability boundary.
+    """The paper's r1 = 3.15 slice at its optimum's r2, with r0 raised to the stability boundary.
 
     (Kp, Ki, Kd) of the point (r0*, r1, r2) where r0* is the largest r0 with a
     stable loop (bisection of the tuner's stability test to 1e-7 relative),
@@ -207,22 +203,22 @@ def boundary_gains(r1: float = 3.15, r2: float = 2.2460, network=PAPER_NOMINAL, 
 
     lo, hi = 1.2189, 2.0
     if not stable(lo):
-        raise ValueError(f"the seed's optimum (r0 = {lo}, r1 = {r1}, r2 = {r2}) is not stable on this loop")
+        raise ValueError(f"the paper's optimum (r0 = {lo}, r1 = {r1}, r2 = {r2}) is not stable on this loop")
     while stable(hi):
         lo, hi = hi, 2.0 * hi
         if hi > 1e4:
-            raise ValueError("no stability boundary in r0 above the seed's optimum")
+            raise ValueError("no stability boundary in r0 above the paper's optimum")
     while hi - lo > 1e-7 * hi:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if stable(mid) else (lo, mid)
     return gains_from_r(hi, r1, r2, model.op) + (hi,)
 
 
-def _seed_boundary(known: bool):
+def _paper_boundary(known: bool):
     def values(ctx: DesignContext):
         net = ctx.nominal if known else PAPER_NOMINAL
         kp, ki, kd, r0 = boundary_gains(network=net, **ctx.loop_kwargs(coefficients="derived"))
-        where = "the network the controller knows" if known else "the seed's nominal network"
+        where = "the network the controller knows" if known else "the paper's nominal network"
         return _pid(ctx, kp, ki, kd), {
             "gains": {"Kp": kp, "Ki": ki, "Kd": kd},
             "rule": f"r1 = 3.15, r2 = 2.246, r0 raised to the stability boundary, r0 = {r0:.6g} "
@@ -231,13 +227,13 @@ def _seed_boundary(known: bool):
     return values
 
 
-def _seed_point_known(ctx: DesignContext):
-    """The seed's optimum as a point (r0, r1, r2) = (1.2189, 3.15, 2.246), at the known network."""
+def _paper_point_known(ctx: DesignContext):
+    """The paper's optimum as a point (r0, r1, r2) = (1.2189, 3.15, 2.246), at the known network."""
     from aqm_tuner.linear_model import gains_from_r, operating_point
 
     kp, ki, kd = gains_from_r(1.2189, 3.15, 2.2460, operating_point(*ctx.nominal))
     return _pid(ctx, kp, ki, kd), {"gains": {"Kp": kp, "Ki": ki, "Kd": kd},
-                                   "rule": "the seed's optimum (r0, r1, r2) = (1.2189, 3.15, 2.246) "
+                                   "rule": "the paper's optimum (r0, r1, r2) = (1.2189, 3.15, 2.246) "
                                            "mapped to gains at the network the controller knows",
                                    **linear_analysis(ctx, kp, ki, kd)}
 
@@ -339,13 +335,13 @@ def _red(ctx: DesignContext):
 
 
 ENTRIES: dict[str, Entry] = {e.name: e for e in [
-    Entry("seed_optimum", "seed's optimum (r1 = 3.15)", _fixed(PAPER_OPTIMUM, "the seed's published optimum")),
-    Entry("seed_remark", "seed's remark point (r1 = 1)",
-          _fixed(PAPER_REMARK_POINT, "the seed's remark point")),
-    Entry("seed_boundary", "seed's slice r1 = 3.15, boundary point", _seed_boundary(False)),
-    Entry("seed_optimum_known", "seed's optimum point at the known network", _seed_point_known,
+    Entry("paper_optimum", "paper's optimum (r1 = 3.15)", _fixed(PAPER_OPTIMUM, "the paper's published optimum")),
+    Entry("paper_remark", "paper's remark point (r1 = 1)",
+          _fixed(PAPER_REMARK_POINT, "the paper's remark point")),
+    Entry("paper_boundary", "paper's slice r1 = 3.15, boundary point", _paper_boundary(False)),
+    Entry("paper_optimum_known", "paper's optimum point at the known network", _paper_point_known,
           cases=("robustness",)),
-    Entry("seed_boundary_known", "seed's boundary point at the known network", _seed_boundary(True),
+    Entry("paper_boundary_known", "paper's boundary point at the known network", _paper_boundary(True),
           cases=("robustness",)),
     Entry("optimum", "certified optimum (derived)", _optimum("derived")),
     Entry("optimum_paper", "certified optimum (paper coefficients)", _optimum("paper")),
@@ -357,6 +353,10 @@ ENTRIES: dict[str, Entry] = {e.name: e for e in [
     Entry("pie_tuned", "PIE (tuned)", _pie(True)),
     Entry("red", "RED (set for the case)", _red),
 ]}
+
+#: the controller names before 0.3 ("seed" meant the paper): still accepted by --laws, with a warning
+RENAMED_ENTRIES = {old: old.replace("seed_", "paper_", 1) for old in (
+    "seed_optimum", "seed_remark", "seed_boundary", "seed_optimum_known", "seed_boundary_known")}
 
 
 def available_entries() -> dict[str, str | None]:
@@ -606,7 +606,11 @@ def _names(text: str | None, known: Mapping[str, Any], what: str, default: Seque
     names = [s.strip() for s in text.split(",") if s.strip()]
     if not names:
         raise ParameterError(f"--{what} is empty: give one or more of {', '.join(known)}")
-    for n in names:
+    for i, n in enumerate(names):
+        if what == "laws" and n in RENAMED_ENTRIES:
+            print(f"aqm compare: --laws {n} is now {RENAMED_ENTRIES[n]} (the old name is deprecated)",
+                  file=sys.stderr)
+            n = names[i] = RENAMED_ENTRIES[n]
         if n not in known:
             raise ParameterError(f"--{what}: unknown {n!r}{did_you_mean(n, known)} (known: {', '.join(known)})")
     return list(dict.fromkeys(names))
@@ -726,7 +730,7 @@ def run(args) -> int:
         for c in cases:
             print(f"\n== {c}: {CASES[c].title}")
             print(results_table(res, c))
-        print("\n== the seed's claims")
+        print("\n== the paper's claims")
         for cl in claims(res):
             print(f"- {cl.claim}: {cl.verdict.upper()} — {cl.evidence}")
         for f in figures:

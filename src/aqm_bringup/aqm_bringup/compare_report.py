@@ -1,4 +1,4 @@
-"""What ``aqm compare`` shows: the tables, the seed's claims checked, the figures, docs/results.md.
+"""What ``aqm compare`` shows: the tables, the paper's claims checked, the figures, docs/results.md.
 
 Everything here is made from a :class:`aqm_bringup.compare.CompareResult` (the
 cells' results; nothing is simulated here), so changing a table or the text
@@ -70,10 +70,10 @@ def design_table(res: CompareResult, case: str) -> str:
 
 @dataclass
 class Claim:
-    """One of the seed's claims checked against the runs."""
+    """One of the paper's claims checked against the runs."""
 
     claim: str
-    verdict: str          # "reproduces"/"does not reproduce" (the seed's), "holds"/"does not hold", "partly", "not run"
+    verdict: str          # "reproduces"/"does not reproduce" (the paper's), "holds"/"does not hold", "partly", "not run"
     evidence: str
 
 
@@ -97,42 +97,42 @@ def _kendall(res: CompareResult, case: str, a: str, b: str, metric: str = "ise")
 
 
 def claims(res: CompareResult) -> list[Claim]:
-    """The seed's claims (and this issue's), with the measured evidence."""
+    """The paper's claims (and this issue's), with the measured evidence."""
     out = []
     plants = [p for p in ("fluid", "flows", "packet") if p in res.plants]
-    if "example" in res.cases and "seed_optimum" in res.entries:
-        ov = {p: _m(res, "example", "seed_optimum", p, "overshoot") for p in plants}
+    if "example" in res.cases and "paper_optimum" in res.entries:
+        ov = {p: _m(res, "example", "paper_optimum", p, "overshoot") for p in plants}
         ok = all(math.isfinite(v) and v < 2.0 for v in ov.values())
         extra = ""
         if "optimum" in res.entries:
             extra = "; the certified optimum: " + ", ".join(
                 f"{fmt(_m(res, 'example', 'optimum', p, 'overshoot'), '.3g')} % ({p})" for p in plants)
-        out.append(Claim("no overshoot for the proposed PID (the seed's example, from an empty queue)",
+        out.append(Claim("no overshoot for the proposed PID (the paper's example, from an empty queue)",
                          "reproduces" if ok else "does not reproduce",
-                         "overshoot of the seed's optimum: " + ", ".join(
+                         "overshoot of the paper's optimum: " + ", ".join(
                              f"{fmt(v, '.3g')} % ({p})" for p, v in ov.items()) + extra))
         pis = [e for e in ("pi_hollot", "pi_hollot_pm") if e in res.entries]
         if pis:
             parts, verdicts = [], []
             for p in plants:
-                s = _m(res, "example", "seed_optimum", p, "settling_time")
+                s = _m(res, "example", "paper_optimum", p, "settling_time")
                 for e in pis:
                     s_pi = _m(res, "example", e, p, "settling_time")
                     shorter = math.isfinite(s) and (not math.isfinite(s_pi) or s < s_pi)
                     verdicts.append(shorter)
                     parts.append(f"{p}: {fmt(s, '.3g')} s vs {fmt(s_pi, '.3g')} s "
                                  f"({ENTRIES[e].label}{', never settles' if not math.isfinite(s_pi) else ''})")
-                r, r_pi = (_m(res, "example", "seed_optimum", p, "rise_time"),
+                r, r_pi = (_m(res, "example", "paper_optimum", p, "rise_time"),
                            _m(res, "example", pis[-1], p, "rise_time"))
                 parts.append(f"{p} rise time {fmt(r, '.3g')} s vs {fmt(r_pi, '.3g')} s")
             verdict = ("reproduces" if all(verdicts) else "does not reproduce" if not any(verdicts)
                        else "partly")
             out.append(Claim("shorter settling time than the PI (with a longer rise time)", verdict,
-                             "2 % settling of the seed's optimum vs Hollot's PI: " + "; ".join(parts)))
+                             "2 % settling of the paper's optimum vs Hollot's PI: " + "; ".join(parts)))
     if "robustness" in res.cases:
         p = plants[0]
-        pairs = [(o, b) for o, b in (("seed_optimum", "seed_boundary"),
-                                      ("seed_optimum_known", "seed_boundary_known"))
+        pairs = [(o, b) for o, b in (("paper_optimum", "paper_boundary"),
+                                      ("paper_optimum_known", "paper_boundary_known"))
                  if o in res.entries and ENTRIES[o].applies("robustness")]
         for opt, bnd in pairs:
             q = {k: _m(res, "robustness", opt, p, k) for k in ("q_min", "q_p5", "q_p95", "q_max")}
@@ -180,7 +180,7 @@ def claims(res: CompareResult) -> list[Claim]:
             ok.append(math.isfinite(a) and math.isfinite(b) and a < b)
             parts.append(f"{p}: {fmt(a, '.3g')} % vs {fmt(b, '.3g')} %")
         out.append(Claim("the decay-constrained design overshoots less than the plain optimum on the "
-                         "seed's real plant (issue 12)", "holds" if all(ok) else
+                         "paper's real plant (issue 12)", "holds" if all(ok) else
                          "does not hold" if not any(ok) else "partly", "; ".join(parts)))
     return out
 
@@ -225,7 +225,7 @@ def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str =
                     ax.plot(t[keep], np.asarray(tr["q"], dtype=float)[keep], lw=1.1, color=colours[e],
                             ls="--" if baseline else "-", label=ENTRIES[e].label)
             ax.axhline(100.0, color="k", ls=":", lw=0.8)
-            ax.set_title(f"the seed's example, {names.get(plant, plant)} plant (seed {seed})")
+            ax.set_title(f"the paper's example, {names.get(plant, plant)} plant (seed {seed})")
             ax.set_xlabel("time [s]")
             ax.set_xlim(0, window)
             ax.set_ylim(0, 300)
@@ -260,7 +260,7 @@ def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str =
         axes[0, 0].legend(fontsize=7, loc="upper right")
         for ax in axes[:, 0]:
             ax.set_ylabel("q [packets]")
-        fig.suptitle(f"the seed's robustness scenario (seed {seed}); shaded: [50, 140] packets")
+        fig.suptitle(f"the paper's robustness scenario (seed {seed}); shaded: [50, 140] packets")
         written.append(_save(plt, fig, directory / f"{prefix}robustness.png"))
         tr = next((res.traces[k] for k in sorted(res.traces) if k[0] == "robustness" and k[3] == seed
                    and {"N", "C", "Tp"} <= set(res.traces[k])), None)
@@ -397,28 +397,28 @@ def _discussion(res: CompareResult) -> list[str]:
                     f"that brings them back acts a round trip ({_g(op_real.R0)} s) later: the overshoot "
                     "is a large-signal transient, which the linearisation the designs rest on does not "
                     "describe.")
-            if has("example", "seed_optimum"):
-                text += (f" The seed's optimum overshoots by {_g(m('example', 'seed_optimum', 'overshoot'))} % "
-                         f"on the {p0} plant; the seed does not state its initial condition.")
-            if has("example", "seed_optimum", "optimum"):
-                better = m("example", "optimum", "settling_time") < m("example", "seed_optimum", "settling_time")
+            if has("example", "paper_optimum"):
+                text += (f" The paper's optimum overshoots by {_g(m('example', 'paper_optimum', 'overshoot'))} % "
+                         f"on the {p0} plant; the paper does not state its initial condition.")
+            if has("example", "paper_optimum", "optimum"):
+                better = m("example", "optimum", "settling_time") < m("example", "paper_optimum", "settling_time")
                 text += (" The certified optimum overshoots "
-                         + ("more" if m("example", "optimum", "overshoot") > m("example", "seed_optimum", "overshoot")
+                         + ("more" if m("example", "optimum", "overshoot") > m("example", "paper_optimum", "overshoot")
                             else "less")
                          + f" ({_g(m('example', 'optimum', 'overshoot'))} %): it minimises Psi, a "
                          "frequency-domain cost, not the step response; its linearised loop on the real "
                          f"plant decays faster (spectral abscissa {_g(_info(res, 'example', 'optimum', 'abscissa_real'))} "
-                         f"1/s against {_g(_info(res, 'example', 'seed_optimum', 'abscissa_real'))} 1/s for "
-                         "the seed's point) and it settles "
+                         f"1/s against {_g(_info(res, 'example', 'paper_optimum', 'abscissa_real'))} 1/s for "
+                         "the paper's point) and it settles "
                          + ("sooner" if better else "later")
                          + f" ({_g(m('example', 'optimum', 'settling_time'))} s against "
-                         f"{_g(m('example', 'seed_optimum', 'settling_time'))} s).")
+                         f"{_g(m('example', 'paper_optimum', 'settling_time'))} s).")
             out += [text, ""]
         if has("example", "pi_hollot"):
             a = _info(res, "example", "pi_hollot", "abscissa_real")
             ex = hollot_pi(*HOLLOT_EXAMPLE)
             z, R0 = _info(res, "example", "pi_hollot", "z"), _info(res, "example", "pi_hollot", "R0")
-            text = ("**Hollot's PI on the seed's example.** Designed by the published rule for the nominal "
+            text = ("**Hollot's PI on the paper's example.** Designed by the published rule for the nominal "
                     f"network, its loop is {stable_word(a)} on the real plant (spectral abscissa {_g(a)} 1/s; "
                     f"{_g(_info(res, 'example', 'pi_hollot', 'abscissa_nominal'))} 1/s on the nominal one). "
                     f"The real plant has {_g(real[0])} flows against the design's {_g(nom[0])} and a round "
@@ -436,8 +436,8 @@ def _discussion(res: CompareResult) -> list[str]:
                          f"(`pi_hollot_pm`, abscissa {_g(_info(res, 'example', 'pi_hollot_pm', 'abscissa_real'))} "
                          f"1/s on the real plant) is {stable_word(_info(res, 'example', 'pi_hollot_pm', 'abscissa_real'))}"
                          f" there; its 2 % settling time is {_g(m('example', 'pi_hollot_pm', 'settling_time'))} s"
-                         + (f" against the seed's optimum's {_g(m('example', 'seed_optimum', 'settling_time'))} s"
-                            if has("example", "seed_optimum") else "") + ".")
+                         + (f" against the paper's optimum's {_g(m('example', 'paper_optimum', 'settling_time'))} s"
+                            if has("example", "paper_optimum") else "") + ".")
             out += [text, ""]
         if has("example", "pie"):
             a = _info(res, "example", "pie", "abscissa_real")
@@ -468,7 +468,7 @@ def _discussion(res: CompareResult) -> list[str]:
             out += [text, ""]
         if "flows" in res.plants:
             present = [(e, lab) for e, lab in (("optimum", "the certified optimum"),
-                                                ("seed_optimum", "the seed's optimum")) if has("example", e)]
+                                                ("paper_optimum", "the paper's optimum")) if has("example", e)]
             spread = {e: m("example", e, "q_p95", "flows") - m("example", e, "q_p5", "flows") for e, _ in present}
             settled = [e for e in res.designs["example"]
                        if math.isfinite(m("example", e, "settling_time", "flows"))]
@@ -479,35 +479,35 @@ def _discussion(res: CompareResult) -> list[str]:
                        f"only {_list([ENTRIES[e].label for e in settled])} settle(s) in the 2 % sense")
                     + "; its step metrics mix the transient with the noise.")
             if len(present) == 2:
-                tighter = spread["seed_optimum"] < spread["optimum"]
-                text += (" The seed's point (more derivative, less integral gain) holds the per-flow queue "
+                tighter = spread["paper_optimum"] < spread["optimum"]
+                text += (" The paper's point (more derivative, less integral gain) holds the per-flow queue "
                          + ("tighter" if tighter else "looser") + " than the Psi optimum.")
             out += [text, ""]
-    if has("robustness", "seed_optimum"):
+    if has("robustness", "paper_optimum"):
         nom, real = res.networks["robustness"]["nominal"], res.networks["robustness"]["real"]
-        a = _info(res, "robustness", "seed_optimum", "abscissa_nominal")
-        text = ("**The robustness scenario.** The seed's published gains were designed for Tp = "
+        a = _info(res, "robustness", "paper_optimum", "abscissa_nominal")
+        text = ("**The robustness scenario.** The paper's published gains were designed for Tp = "
                 f"{_g(PAPER_TP)} s; the scenario's controller knows Tp = {_g(nom[2])} s and the network averages "
                 f"Tp = {_g(real[2])} s. With those gains the linearised loop is {stable_word(a)} at the known "
                 f"network (abscissa {_g(a)} 1/s): the queue stays between "
-                f"{_g(m('robustness', 'seed_optimum', 'q_min'))} and {_g(m('robustness', 'seed_optimum', 'q_max'))} "
-                f"packets after the transient (p5–p95: {_g(m('robustness', 'seed_optimum', 'q_p5'))}–"
-                f"{_g(m('robustness', 'seed_optimum', 'q_p95'))}).")
-        if has("robustness", "seed_optimum_known"):
-            ak = _info(res, "robustness", "seed_optimum_known", "abscissa_nominal")
+                f"{_g(m('robustness', 'paper_optimum', 'q_min'))} and {_g(m('robustness', 'paper_optimum', 'q_max'))} "
+                f"packets after the transient (p5–p95: {_g(m('robustness', 'paper_optimum', 'q_p5'))}–"
+                f"{_g(m('robustness', 'paper_optimum', 'q_p95'))}).")
+        if has("robustness", "paper_optimum_known"):
+            ak = _info(res, "robustness", "paper_optimum_known", "abscissa_nominal")
             text += (" Read as a point of the normalised plane, (r0, r1, r2) = (1.2189, 3.15, 2.246) mapped to "
-                     f"gains at the known network (`seed_optimum_known`), the loop is {stable_word(ak)} (abscissa "
-                     f"{_g(ak)} 1/s) and the queue stays between {_g(m('robustness', 'seed_optimum_known', 'q_min'))} "
-                     f"and {_g(m('robustness', 'seed_optimum_known', 'q_max'))} packets (p5–p95: "
-                     f"{_g(m('robustness', 'seed_optimum_known', 'q_p5'))}–"
-                     f"{_g(m('robustness', 'seed_optimum_known', 'q_p95'))}). The seed does not say which it "
+                     f"gains at the known network (`paper_optimum_known`), the loop is {stable_word(ak)} (abscissa "
+                     f"{_g(ak)} 1/s) and the queue stays between {_g(m('robustness', 'paper_optimum_known', 'q_min'))} "
+                     f"and {_g(m('robustness', 'paper_optimum_known', 'q_max'))} packets (p5–p95: "
+                     f"{_g(m('robustness', 'paper_optimum_known', 'q_p5'))}–"
+                     f"{_g(m('robustness', 'paper_optimum_known', 'q_p95'))}). The paper does not say which it "
                      "simulated.")
-        for opt, bnd in (("seed_optimum", "seed_boundary"), ("seed_optimum_known", "seed_boundary_known")):
+        for opt, bnd in (("paper_optimum", "paper_boundary"), ("paper_optimum_known", "paper_boundary_known")):
             if has("robustness", opt, bnd):
                 wider = (m("robustness", bnd, "q_p95") - m("robustness", bnd, "q_p5")
                          > m("robustness", opt, "q_p95") - m("robustness", opt, "q_p5"))
                 text += (f" The boundary point `{bnd}`"
-                         + (" (r0 raised to the stability limit at the optimum's r1, r2)" if bnd == "seed_boundary"
+                         + (" (r0 raised to the stability limit at the optimum's r1, r2)" if bnd == "paper_boundary"
                             else "") + f" is {stable_word(_info(res, 'robustness', bnd, 'abscissa_real'))} at the scenario's mean "
                          "network and its queue swings " + ("wider" if wider else "no wider")
                          + f" than `{opt}`'s (p5–p95: {_g(m('robustness', bnd, 'q_p5'))}–"
@@ -569,13 +569,13 @@ def _baselines_section(res: CompareResult) -> list[str]:
     out.append(
         "**RED**: min_th = q0/2, max_th = 3q0/2, max_p = 2 p0 (p0 = 2/W0² of the nominal network), "
         "w_q = 0.002 per packet, gentle; then p_b(q0) = p0: RED's equilibrium is q0 on the network "
-        "it is set for. **The seed's points**: its published gains (`seed_optimum`, `seed_remark`); "
-        "`seed_boundary`: r1 = 3.15, r2 = 2.246 and r0 raised to the stability boundary (bisection "
-        "of the tuner's stability test) on the loop that runs at the seed's nominal network, the "
-        "seed not giving its boundary point's values; in the robustness case also the optimum's "
+        "it is set for. **The paper's points**: its published gains (`paper_optimum`, `paper_remark`); "
+        "`paper_boundary`: r1 = 3.15, r2 = 2.246 and r0 raised to the stability boundary (bisection "
+        "of the tuner's stability test) on the loop that runs at the paper's nominal network, the "
+        "paper not giving its boundary point's values; in the robustness case also the optimum's "
         "normalised point and that boundary at the network the controller knows (`*_known`). "
         "**The tuner's designs**: `optimum`, `optimum_paper` are `aqm design` for the case's tuner "
-        "section (derived / the seed's coefficients); `robust` minimises the worst-case Psi over "
+        "section (derived / the paper's coefficients); `robust` minimises the worst-case Psi over "
         "the vertices of a box of networks (the example: from the nominal to the real values; the "
         "scenario: mean − 2 std to mean + pulse + 2 std of each quantity); `decay` (when the tuner "
         "has it) minimises Psi with the spectral abscissa at most −σ, σ halfway between the plain "
@@ -621,7 +621,7 @@ def document(res: CompareResult, *, figures: Sequence[str], command: str, versio
     """The whole of docs/results.md as text."""
     names = {"fluid": "fluid", "flows": "per-flow", "packet": "packet-level"}
     plants = _list([names.get(p, p) for p in res.plants])
-    out = [f"# Results: the seed's comparison on the {plants} plant{'s' if len(res.plants) > 1 else ''}",
+    out = [f"# Results: the paper's comparison on the {plants} plant{'s' if len(res.plants) > 1 else ''}",
            "",
            "*Generated by `aqm compare` (`src/aqm_bringup/aqm_bringup/compare.py`); do not edit by hand, "
            "rerun the command.* To regenerate it with every controller and plant model the install "
@@ -635,13 +635,13 @@ def document(res: CompareResult, *, figures: Sequence[str], command: str, versio
            "`--scheduler tcp://HOST:8786` runs the cells on a Dask cluster instead of the local cores.",
            ""]
     out += _run_section(res, command, versions)
-    out += ["## The seed's claims", "",
+    out += ["## The paper's claims", "",
             "| claim | verdict | measured |", "|---|---|---|"]
     out += [f"| {c.claim} | **{c.verdict}** | {c.evidence} |" for c in claims]
     out.append("")
     figs = {f.rsplit("/", 1)[-1]: f for f in figures}
     for case in res.cases:
-        out += [f"## {'The seed' + chr(39) + 's example' if case == 'example' else 'The robustness scenario'}",
+        out += [f"## {'The paper' + chr(39) + 's example' if case == 'example' else 'The robustness scenario'}",
                 "", CASES[case].title[0].upper() + CASES[case].title[1:] + ".", "",
                 "Controllers (gains in 1/packet, 1/(packet s), s/packet):", "", design_table(res, case), "",
                 "Closed loop (mean ± spread over the seeds):", "", results_table(res, case), ""]

@@ -80,12 +80,14 @@ def execute_cell(fn_path: str, spec: dict) -> dict:
 #: a change there keeps the cache; bump CELL_FORMAT when execute_cell's result changes
 CODE_PACKAGES = ("aqm_common", "aqm_plant", "aqm_pid_controller", "aqm_tuner", "aqm_bringup")
 NOT_IN_RESULTS = ("runner.py", "compare_report.py", "loop_figures.py", "tuning_figures.py", "cli.py",
-                  "cli_design.py", "cli_loop.py", "orchestrate.py", "processes.py", "recorder.py")
+                  "cli_design.py", "cli_loop.py", "orchestrate.py", "processes.py", "recorder.py",
+                  # the ROS adapters and the push bookkeeping: the cells run the loops in-process
+                  "node.py", "push.py")
 
 
 @functools.lru_cache(maxsize=1)
 def code_fingerprint() -> str:
-    """SHA-256 of this project's code (every .py/.cc/.h file of its packages) and numpy/scipy versions.
+    """SHA-256 of this project's code (every .py/.cc/.cpp/.h file of its packages) and numpy/scipy versions.
 
     Part of every cell key: after a change of the code a cell is computed again,
     while documents, tests and the modules of :data:`NOT_IN_RESULTS` can change
@@ -102,7 +104,7 @@ def code_fingerprint() -> str:
         for root in roots:
             for path in sorted(Path(root).rglob("*")):
                 rel = path.relative_to(root)
-                if (path.suffix in (".py", ".cc", ".h") and "test" not in rel.parts
+                if (path.suffix in (".py", ".cc", ".cpp", ".h") and "test" not in rel.parts
                         and rel.as_posix() not in NOT_IN_RESULTS):
                     h.update(f"{pkg}/{rel.as_posix()}\0".encode())
                     h.update(path.read_bytes())

@@ -123,7 +123,7 @@ def test_claims_follow_the_numbers():
     def row(entry, **m):
         return Row("example", entry, entry, "fluid", [1], {k: Stat.of([v]) for k, v in m.items()})
 
-    res = _result([row("seed_optimum", overshoot=0.5, settling_time=10.0, rise_time=2.0),
+    res = _result([row("paper_optimum", overshoot=0.5, settling_time=10.0, rise_time=2.0),
                    row("pi_hollot", settling_time=math.nan, rise_time=1.0),
                    row("pi_hollot_pm", settling_time=20.0, rise_time=1.0)])
     got = {c.claim.split(" (")[0]: c.verdict for c in claims(res)}
@@ -156,3 +156,11 @@ def test_the_decay_entry_asks_the_design_for_a_decay_rate():
     out = compare.design_cell({**spec, "options": {"decay": 0.5}})
     assert out["info"]["sigma"] == 0.5 and "sigma given" in out["info"]["rule"]
     assert "0.5 1/s" in out["info"]["rule"] and out["info"]["design_abscissa"] <= -0.5
+
+
+def test_the_old_controller_names_are_aliases_with_a_warning(capsys):
+    got = compare._names("seed_optimum,red,paper_remark,seed_remark", compare.ENTRIES, "laws", [])
+    assert got == ["paper_optimum", "red", "paper_remark"]
+    err = capsys.readouterr().err
+    assert "--laws seed_optimum is now paper_optimum" in err and "deprecated" in err
+    assert set(compare.RENAMED_ENTRIES.values()) <= set(compare.ENTRIES)
