@@ -31,6 +31,12 @@ def small_queue_law(k: int, q: float) -> float:
     return kinked_law(k, q, q_ref=10.0)
 
 
+def red_coded_law(k: int, q: float) -> tuple[float, float]:
+    """:func:`kinked_law` with RED's marking codes: below (1) at p = 0, count (2) or wait (3)."""
+    p = kinked_law(k, q)
+    return p, (1.0 if p == 0.0 else (2.0 if (k // 200) % 2 == 0 else 3.0))
+
+
 #: name -> (plant values, samples, law or None (p held at p_init))
 CASES = {
     "fluid_seed_plant": (dict(q_init=20.0), 3000, kinked_law),
@@ -42,11 +48,65 @@ CASES = {
                                        step_N_values=[70.0]), 2500, kinked_law),
     "fluid_R_below_dt": (dict(N=3.0, C=2000.0, Tp=0.0, dt=0.004, sample_period=0.02,
                               buffer=50.0), 1500, small_queue_law),
-    "flows_seed_plant": (dict(model="flows", seed=3, Tp_spread=0.1), 1500, kinked_law),
+    # the plain per-flow model (its TCP behaviours off: recorded before they existed)
+    "flows_seed_plant": (dict(model="flows", seed=3, Tp_spread=0.1, flows_whole_packets=False,
+                              flows_red_spacing=False), 1500, kinked_law),
+    # the per-flow model as configured by default, and with every behaviour on (RED's codes)
+    "flows_defaults": (dict(model="flows", seed=3, Tp_spread=0.1), 1500, red_coded_law),
+    "flows_all_behaviours": (dict(model="flows", seed=3, flows_once_per_rtt=True, flows_timeouts=True,
+                                  packet_drop_above=0.15), 1500, red_coded_law),
 }
 
 #: the digests recorded for each case (see the module docstring)
 RECORDED = {
+    'flows_all_behaviours': {
+        't': '194f60bfc9eee93e',
+        'q': '96fc3dd8611c15ee',
+        'W': '18ac9c3af1e418ab',
+        'R': 'b63d49282ef0a516',
+        'p': '6fff18f330711b3d',
+        'p_applied': 'b94dc0cff10ed2b2',
+        'throughput': '7c26d429eaedd515',
+        'utilisation': '7b78b7666853b20e',
+        'arrival_rate': '82747a4464118da1',
+        'drops': '613513d3912003b4',
+        'N': '9c072761e53bffff',
+        'C': '4226564ecc23c72a',
+        'Tp': 'bfdb2ff6003bb3cd',
+        'invalid_p': 'ff6698a6e831ffcf',
+        'p_clamped': 'ff6698a6e831ffcf',
+        'p_ignored': 'ff6698a6e831ffcf',
+        'marking': 'eade1b271d5621b6',
+        'marking_ignored': 'ff6698a6e831ffcf',
+        'marks': 'aef471cac40661af',
+        'timeouts': 'ac78fb2bb0c0a552',
+        'fast_recoveries': '651229de4a57abd9',
+        'early_drops': '613513d3912003b4',
+    },
+    'flows_defaults': {
+        't': '194f60bfc9eee93e',
+        'q': 'e905523362a9eae1',
+        'W': '7a8b80e747ccd642',
+        'R': '995966fdf02a1920',
+        'p': '751f581887284c37',
+        'p_applied': 'fec9f1bc3e237a2a',
+        'throughput': 'f2adc6f9eb0914dd',
+        'utilisation': '2a163ff2c10a8a81',
+        'arrival_rate': '41afa7f63cd03b7a',
+        'drops': 'ff6698a6e831ffcf',
+        'N': '9c072761e53bffff',
+        'C': '4226564ecc23c72a',
+        'Tp': 'bfdb2ff6003bb3cd',
+        'invalid_p': 'ff6698a6e831ffcf',
+        'p_clamped': 'ff6698a6e831ffcf',
+        'p_ignored': 'ff6698a6e831ffcf',
+        'marking': '97bd2b490c048a01',
+        'marking_ignored': 'ff6698a6e831ffcf',
+        'marks': 'c80524ccacfbfca2',
+        'timeouts': 'ff6698a6e831ffcf',
+        'fast_recoveries': 'ff6698a6e831ffcf',
+        'early_drops': 'ff6698a6e831ffcf',
+    },
     'flows_seed_plant': {
         't': '194f60bfc9eee93e',
         'q': '428213f92626f006',
@@ -178,7 +238,8 @@ def digest(values: dict, n: int, law) -> dict[str, str]:
         s = sim.sample()
         rows.append(s)
         if law is not None:
-            sim.set_mark_probability(law(k, s["q"]))
+            answer = law(k, s["q"])
+            sim.set_mark_probability(*(answer if isinstance(answer, tuple) else (answer,)))
         sim.advance()
     return {key: hashlib.sha256(np.array([r[key] for r in rows], dtype=np.float64).tobytes())
             .hexdigest()[:16] for key in rows[0]}
