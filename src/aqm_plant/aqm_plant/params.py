@@ -29,7 +29,7 @@ from .flows import MAX_FLOWS, MAX_MARKS_IN_FLIGHT
 from .router_queue import MAX_HISTORY_STEPS
 from .scenarios import XI_MAX, robust_range
 
-__all__ = ["PLANT_PARAMS", "RUNTIME_PARAMS", "MODELS", "SCENARIOS", "check_plant_values",
+__all__ = ["PLANT_PARAMS", "RUNTIME_PARAMS", "MODELS", "SCENARIOS", "check_plant_values", "flow_options",
            "MAX_HISTORY_STEPS", "MAX_FLOWS", "MAX_MARKS_IN_FLIGHT", "N_MAX", "C_MIN", "W_MAX_MAX", "TIME_MAX"]
 
 MODELS = ("fluid", "flows", "packet")
@@ -94,13 +94,25 @@ PLANT_PARAMS: list[ParamSpec] = [
     _ro("W_max", 1000.0, "largest congestion window", "packets", min=1.0, max=W_MAX_MAX),
     _ro("Tp_spread", 0.0, "flows model: flow i has Tp_i = Tp + Tp_spread*(u_i - 1/2), "
         "u_i evenly spread in (0, 1)", "s", **_NONNEG),
+    # the per-flow model's TCP behaviours (docs/plant.md, "The per-flow model"; off = the plain AIMD model)
+    _ro("flows_once_per_rtt", False, "flows model: at most one window reduction per round trip (marks "
+        "and losses), as TCP's CWR and fast-recovery states"),
+    _ro("flows_whole_packets", True, "flows model: a flow sends floor(W) packets per round trip and a "
+        "reduction leaves max(2, floor(W)/2) (TCP's ssthresh floor of 2 segments)"),
+    _ro("flows_timeouts", False, "flows model: a loss (overflow, or an early drop with p above "
+        "packet_drop_above) without three duplicate acks ends in a retransmission timeout (the flow "
+        "idles, then slow start from W = 1); the flows start in slow start"),
+    _ro("flows_min_rto", 1.0, "flows model: smallest retransmission timeout (ns-3's MinRto)", "s",
+        min=0.0, min_exclusive=True, max=60.0),
+    _ro("flows_red_spacing", True, "flows model: with RED's marking codes the router spaces its marks "
+        "by Floyd's count (or wait), as the packet model's queue disc, instead of independent marks"),
     _ro("model", "fluid", "plant model: fluid (Misra-Gong-Towsley), flows (N individual flows) or "
         "packet (N TCP flows on ns-3; needs `make ns3`)", choices=MODELS),
     # the packet model (ns-3)
     _ro("packet_tcp", "newreno", "packet model: TCP congestion control", choices=("newreno", "cubic")),
     _ro("packet_ecn", True, "packet model: the flows negotiate ECN (the router marks them; without "
         "ECN it drops)"),
-    _ro("packet_drop_above", 1.0, "packet model: with p above this the router drops even "
+    _ro("packet_drop_above", 1.0, "packet and flows models: with p above this the router drops even "
         "ECN-capable packets (1 = always mark)", min=0.0, max=1.0),
     _ro("packet_size", 1500, "packet model: bytes of a full frame on the bottleneck (C counts "
         "these); the TCP payload is packet_size - 54", "bytes", min=100, max=65535),
@@ -143,6 +155,14 @@ PLANT_PARAMS: list[ParamSpec] = [
         "seconds (Simulink Random Number block default 0.1 s); a whole number of dt steps", "s",
         min=0.0, min_exclusive=True, max=TIME_MAX),
 ]
+
+
+def flow_options(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The :class:`aqm_plant.flows.FlowModel` keyword arguments of the ``flows_*`` parameters
+    (and the router's ``packet_drop_above``)."""
+    return dict(once_per_rtt=values["flows_once_per_rtt"], whole_packets=values["flows_whole_packets"],
+                timeouts=values["flows_timeouts"], min_rto=values["flows_min_rto"],
+                red_spacing=values["flows_red_spacing"], drop_above=values["packet_drop_above"])
 
 
 def _whole_steps(name: str, seconds: float, dt_ns: int, dt: float) -> int:

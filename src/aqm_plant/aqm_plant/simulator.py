@@ -25,7 +25,7 @@ from aqm_common.timeutil import ns_to_sec, sec_to_ns
 
 from .flows import FlowModel
 from .fluid import FluidModel
-from .params import PLANT_PARAMS, RUNTIME_PARAMS, check_plant_values
+from .params import PLANT_PARAMS, RUNTIME_PARAMS, check_plant_values, flow_options
 from .scenarios import scenario_events
 
 __all__ = ["PlantSimulator", "TELEMETRY_KEYS", "MARKING_CODES"]
@@ -82,7 +82,7 @@ class PlantSimulator:
                                      rng=np.random.default_rng(flows_seed))
         else:
             self.model = FlowModel(**common, Tp_spread=v["Tp_spread"],
-                                   rng=np.random.default_rng(flows_seed))
+                                   rng=np.random.default_rng(flows_seed), **flow_options(v))
         self._period = None  # (arrived, drops, q) change over the last sample period
         self._period_s = ns_to_sec(self.sample_period_ns)
         self._flows = isinstance(self.model, FlowModel)
