@@ -24,6 +24,7 @@ VERBS = {
     "simulate": ("aqm_bringup.cli_loop", "closed loop in-process (plant model + control law), metrics"),
     "run": ("aqm_bringup.cli_loop", "closed loop over ROS: three nodes, MCAP recording, metrics, plots"),
     "compare": ("aqm_bringup.compare", "the seed's comparison: controllers x plants x seeds, table, figures, docs"),
+    "validate": ("aqm_bringup.validate", "fluid and per-flow models against packet-level TCP: table, figures, docs"),
 }
 
 
