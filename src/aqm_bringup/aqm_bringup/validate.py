@@ -186,6 +186,8 @@ def validate(cases: Sequence[str], laws: Sequence[str], models: Sequence[str], s
             else:
                 failures.append({"cell": o.label, "error": o.error, "traceback": o.traceback})
         lkeys, lspecs = [], []
+        # plant parameters set with --set win over those a law brings
+        own_plant = {t.split("=", 1)[0].split(".", 1)[1] for t in overrides if t.startswith(PLANT_NODE + ".")}
         for (c, law) in dkeys:
             if (c, law) not in designs:
                 continue
@@ -193,7 +195,8 @@ def validate(cases: Sequence[str], laws: Sequence[str], models: Sequence[str], s
             ctl = {**v[CONTROLLER_NODE], **designs[(c, law)]["values"]}
             for model in models:
                 for seed in seeds:
-                    pl = {**v[PLANT_NODE], **law_plant_values(law), "model": model, "seed": int(seed)}
+                    law_values = {k: x for k, x in law_plant_values(law).items() if k not in own_plant}
+                    pl = {**v[PLANT_NODE], **law_values, "model": model, "seed": int(seed)}
                     lspecs.append({"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
                                    "q_ref": float(v[TUNER_NODE]["q0"]),
                                    "transient_end": float(min(transient, 0.5 * duration)), "trace_points": 1000})
@@ -246,7 +249,8 @@ def table_rows(res: ValidationResult) -> tuple[list[str], list[list[str]]]:
                 row = [f"{c} ({N:g}, {C:g}, {Tp:g}, {q0:g})", law, f"{name} [{unit}]"]
                 for m in res.models:
                     x, s = res.mean(c, law, m, metric), res.spread(c, law, m, metric)
-                    row.append(fmt(x, spec) + (f" ± {fmt(s, '.2g')}" if s > 0 else ""))
+                    noise = s <= 1e-9 * abs(x)            # equal runs up to rounding: no spread
+                    row.append(fmt(x, spec) + ("" if noise or not s > 0 else f" ± {fmt(s, '.2g')}"))
                 if "packet" in res.models:
                     row += [_pct(res.rel(c, law, m, metric)) for m in others]
                 rows.append(row)
