@@ -387,8 +387,13 @@ def document(res: ValidationResult, *, figures: Sequence[str], command: str, ver
                     lines.append(f"  - missed: {c} / {law} / {METRICS[metric][0]}: {_pct(e)}")
         lines.append("")
     extra = ["## Further measurements", "",
-             md_table(["case", "law", "model", "p W² (signal rate × W²)", "timeouts", "q within ±10 % of q0"],
-                      [[c, law, _NAMES[m], fmt(res.mean(c, law, m, "pW2"), ".3g"),
+             "Over t >= the transient as above (timeouts: over the whole run, the start included); "
+             "p is the controller's output, p W² the signal rate times the squared mean window (the "
+             "fluid model's equilibrium puts it at 2; meaningful where the queue is steady).", "",
+             md_table(["case", "law", "model", "p (mean)", "p W² (signal rate × W²)", "timeouts (whole run)",
+                       "q within ±10 % of q0"],
+                      [[c, law, _NAMES[m], fmt(res.mean(c, law, m, "p_mean"), ".3g"),
+                        fmt(res.mean(c, law, m, "pW2"), ".3g"),
                         fmt(res.mean(c, law, m, "timeouts"), ".3g"), fmt(res.mean(c, law, m, "in_band"), ".2f")]
                        for c in res.cases for law in res.laws for m in res.models]), ""]
     lines += extra
