@@ -43,7 +43,7 @@ import math
 
 import numpy as np
 
-from .router_queue import R_MIN, QueueModel, queue_step
+from .router_queue import R_MIN, QueueModel, interpolate, queue_step
 
 __all__ = ["FlowModel", "MAX_FLOWS", "MAX_MARKS_IN_FLIGHT", "DUPACK_THRESHOLD", "LIMITED_TRANSMIT",
            "rto_probability"]
@@ -400,7 +400,7 @@ class FlowModel(QueueModel):
                 # the ack clock: a flow sends as its acks return, and a dropped packet
                 # brings none back (the drop probability one round trip ago)
                 self._pd[k % L] = p_drop
-                x *= 1.0 - self._lookup(self._pd, (q * invC + self.Tp) / dt, p_drop)
+                x *= 1.0 - interpolate(self._pd, L, k, k - (q * invC + self.Tp) / dt, p_drop)
             a = float(x.sum())
             # 1. signals drawn flow by flow: independent marks (and early drops) with p, overflow
             h_mark = p if code == _INDEPENDENT else 0.0
