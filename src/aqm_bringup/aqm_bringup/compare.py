@@ -699,15 +699,12 @@ def _command(args, cases, entries, plants, seeds) -> str:
 
 def run(args) -> int:
     from .compare_report import claims, plot_figures, results_table, write_doc
-    from .runner import make_executor, print_progress
+    from .runner import open_sweep, print_progress, say
 
-    try:
-        cases, entries, plants, seeds, unavailable = _resolve(args)
-        executor = make_executor(args.workers, args.scheduler)
-    except (ParameterError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    opened = open_sweep(args, _resolve)
+    if opened is None:
         return 2
-    say = (lambda s: print(s, file=sys.stderr, flush=True))
+    (cases, entries, plants, seeds, unavailable), executor = opened
     say(f"== aqm compare: {len(cases)} cases x {len(entries)} controllers x {len(plants)} plants "
         f"({', '.join(plants)}) x {len(seeds)} seeds, on {executor.description}; cells cached in "
         f"{Path(args.out) / 'cells'}")

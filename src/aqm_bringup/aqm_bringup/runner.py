@@ -44,7 +44,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from aqm_common.jsonutil import dumps, from_json
 
 __all__ = ["CELL_FORMAT", "CellOutcome", "CellCache", "Executor", "LocalExecutor", "DaskExecutor",
-           "make_executor", "execute_cell", "run_cells", "cell_key", "code_fingerprint", "print_progress"]
+           "make_executor", "execute_cell", "run_cells", "cell_key", "code_fingerprint", "print_progress",
+           "open_sweep", "say"]
 
 #: bump when the meaning of a cached result changes (invalidates every cache)
 CELL_FORMAT = 1
@@ -292,6 +293,24 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
     if scheduler:
         return DaskExecutor(scheduler)
     return LocalExecutor(workers)
+
+
+def say(text: str) -> None:
+    """A progress or status line of a sweep command, on stderr (stdout holds the results)."""
+    print(text, file=sys.stderr, flush=True)
+
+
+def open_sweep(args, resolve: Callable[[Any], tuple]) -> tuple[tuple, Executor] | None:
+    """A sweep command's flags resolved (``resolve(args)``) and its executor made
+    (``--workers``/``--scheduler``); None after the one-line error for a refused flag
+    (the command then exits with status 2, before any cell runs)."""
+    from aqm_common.params import ParameterError
+
+    try:
+        return resolve(args), make_executor(args.workers, args.scheduler)
+    except (ParameterError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
 
 
 def print_progress(outcome: CellOutcome, done: int, total: int) -> None:

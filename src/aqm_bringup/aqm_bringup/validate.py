@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -470,15 +469,12 @@ def _command(args, cases, laws, models, seeds) -> str:
 
 def run(args) -> int:
     from .compare_report import versions
-    from .runner import make_executor, print_progress
+    from .runner import open_sweep, print_progress, say
 
-    try:
-        cases, laws, models, seeds, missing = _resolve(args)
-        executor = make_executor(args.workers, args.scheduler)
-    except (ParameterError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    opened = open_sweep(args, _resolve)
+    if opened is None:
         return 2
-    say = (lambda s: print(s, file=sys.stderr, flush=True))
+    (cases, laws, models, seeds, missing), executor = opened
     say(f"== aqm validate: {len(cases)} cases x {len(laws)} laws x {len(models)} models ({', '.join(models)}) "
         f"x {len(seeds)} seeds, {args.duration:g} s each, on {executor.description}; cells cached in "
         f"{Path(args.out) / 'cells'}")
