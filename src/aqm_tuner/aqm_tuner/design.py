@@ -35,7 +35,7 @@ from .geometry import is_convex, polygon_centroid
 from .linear_model import Gains, LoopModel, NormalisedGains, OperatingPoint, loop_model, r_from_gains
 from .margins import Margins, margins as loop_margins
 from .minimax import minimise_psi
-from .roots import QuasiPolynomial, rightmost_roots
+from .roots import QuasiPolynomial, polish_roots, rightmost_roots
 from .stability import (StabilityGuard, decide_unstable, ideal_companion, ideal_slice, ideal_slices,
                         nyquist_counts, r1_range)
 
@@ -543,6 +543,17 @@ def _decay_constraints(model: LoopModel, sigma: float):
     root is simple (real roots, which collide into pairs with infinite gradients,
     need no constraint of their own).  The margin keeps the iterates strictly
     inside, where the argument-principle guard decides.
+
+    The roots near the line (Re s > -sigma - band) are tracked from one call to
+    the next (the descent's iterates are close): Newton from the previous call's
+    roots (:func:`aqm_tuner.roots.polish_roots`), accepted when the distinct roots it
+    finds right of -sigma - band are as many (conjugates counted twice) as the
+    argument principle on that line counts (:func:`aqm_tuner.decay.shifted_counts`):
+    then they are all the roots there, each simple.  Otherwise (a root entered the
+    band from the left, two collided, Newton failed) the spectral collocation
+    (:func:`aqm_tuner.roots.rightmost_roots`) is computed again.  Tracking gives the
+    collocation's roots to Newton precision at a fraction of its cost (the collocation
+    matrix is n (N + 1) = 100 wide with a derivative filter).
     """
     parts = model.characteristic_parts()
     band = 0.5 * max(sigma, 0.1)
@@ -551,13 +562,48 @@ def _decay_constraints(model: LoopModel, sigma: float):
     R0 = model.op.R0
     lin = np.array([A00, A10, A20])
     lin_scale = float(np.max(np.abs(lin)))
+    tracked = [None]                       # the previous call's roots (None: collocate)
+    count = 6
+
+    # the collocation degree whose matrix n (N + 1) stays at most 72 wide: its eigenvalues
+    # cost a few ms, while a 100-wide one (N = 24 with a derivative filter, n = 4) takes
+    # 80-180 ms on a loaded machine (the BLAS goes multi-threaded above about 90)
+    steer_N = max(12, 72 // QuasiPolynomial.from_terms(model.quasi_polynomial(1.0, 0.0, 0.0)).degree
+                  - 1)
+
+    def complete(x, r) -> bool:
+        """Are the roots r all the roots right of some line Re s = -sc, sc in
+        [sigma + band, sigma + 2 band] (then all those of the band)?  The line is
+        put in the widest gap between the real parts of r (the argument principle is
+        cheap away from roots)."""
+        edges = np.sort(np.concatenate([[sigma + band, sigma + 2 * band],
+                                        -r.real[(-r.real > sigma + band)
+                                                & (-r.real < sigma + 2 * band)]]))
+        k = int(np.argmax(np.diff(edges)))
+        sc = 0.5 * (edges[k] + edges[k + 1])
+        inside = r[r.real > -sc]
+        n = int(np.sum(np.where(inside.imag > 0, 2, 1)))
+        return n == int(shifted_counts(model, np.asarray(x, float), sc)[0])
+
+    def band_roots(x, qp):
+        if tracked[0] is not None:
+            r = polish_roots(qp, tracked[0])[:count]
+            if complete(x, r):
+                tracked[0] = r
+                return r
+        for N in (steer_N, None):          # a small collocation first, verified likewise
+            r = rightmost_roots(qp, count=count, N=N)
+            if N is None or complete(x, r):
+                break
+        tracked[0] = r
+        return r
 
     def cons(x):
         # (i): -chi(-sigma (1 + margin)) <= 0, scaled
         c_lin = -(F0 + lin @ np.array([x[0], x[1], x[2] - R0])) / lin_scale
         vals, grads = [c_lin], [-lin / lin_scale]
         qp = QuasiPolynomial.from_terms(model.quasi_polynomial(*x))
-        roots = rightmost_roots(qp, count=6)
+        roots = band_roots(x, qp)
         near = roots[(roots.real > -sigma - band) & (roots.imag > 1e-6 * (1 + np.abs(roots)))]
         if near.size:
             _, A0, A1, A2 = parts.evaluate(near)

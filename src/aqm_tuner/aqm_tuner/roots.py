@@ -29,12 +29,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 __all__ = [
     "QuasiPolynomial",
     "rightmost_roots",
+    "polish_roots",
+    "ROOT_BACKWARD_ERROR",
     "spectral_abscissa",
     "rhp_root_bound",
     "count_rhp_roots",
@@ -77,13 +80,31 @@ class QuasiPolynomial:
             out = out + np.polyval(c, s) * np.exp(-h * s)
         return out
 
+    @cached_property
+    def _derivative_terms(self):
+        """(h_k, p_k' - h_k p_k, |p_k|) per term: chi' and the terms' size without recomputing."""
+        out = []
+        for h, c in zip(self.delays, self.coeffs):
+            dc = np.polyder(c) if c.size > 1 else np.zeros(1)
+            out.append((h, np.polysub(dc, h * c), np.abs(c)))
+        return tuple(out)
+
     def derivative(self, s):
         """chi'(s) = sum_k (p_k'(s) - h_k p_k(s)) exp(-s h_k)."""
         s = np.asarray(s, dtype=complex)
         out = np.zeros_like(s)
-        for h, c in zip(self.delays, self.coeffs):
-            dc = np.polyder(c) if c.size > 1 else np.zeros(1)
-            out = out + (np.polyval(dc, s) - h * np.polyval(c, s)) * np.exp(-h * s)
+        for h, d, _ in self._derivative_terms:
+            out = out + np.polyval(d, s) * np.exp(-h * s)
+        return out
+
+    def magnitude(self, s):
+        """sum_k sum_i |c_{k,i}| |s|^i |exp(-s h_k)|: the size of chi's terms at s, the
+        scale of the rounding error of chi(s) (its backward-error denominator)."""
+        s = np.asarray(s, dtype=complex)
+        a = np.abs(s)
+        out = np.zeros(s.shape)
+        for h, _, m in self._derivative_terms:
+            out = out + np.polyval(m, a) * np.exp(-h * s.real)
         return out
 
 
@@ -139,19 +160,105 @@ def _generator_matrix(qp: QuasiPolynomial, N: int) -> np.ndarray:
     return M
 
 
-def _newton(qp: QuasiPolynomial, s0: np.ndarray, iterations: int = 30):
-    """Polish approximate roots by Newton on chi; returns (roots, converged mask)."""
+#: a Newton iterate is a root of chi when |chi(s)| is this small against chi's terms at s
+ROOT_BACKWARD_ERROR = 1e-12
+
+
+def _newton(qp: QuasiPolynomial, s0: np.ndarray, iterations: int = 30, deflate=()):
+    """Polish approximate roots by Newton on chi; returns (roots, converged mask).
+
+    An iterate has converged when the last step is at rounding level, or when its
+    backward error |chi(s)| / (size of chi's terms at s) is at most
+    :data:`ROOT_BACKWARD_ERROR`: at a (nearly) multiple root chi' is tiny, so the
+    step f / f' stays far above rounding level in relative terms while chi(s) itself
+    is already zero to machine precision; such a root must not be dropped (it is
+    often the rightmost one, e.g. the double real root on the line Re s = -sigma of
+    a decay-constrained optimum).  ``deflate``: known roots r; Newton then runs on
+    chi(s) / prod (s - r), which does not converge to them (the step is
+    chi / (chi' - chi sum 1 / (s - r))); convergence is still judged on chi.
+    """
     s = np.array(s0, dtype=complex)
-    ok = np.zeros(s.shape, bool)
-    for _ in range(iterations):
+    small = np.zeros(s.shape, bool)
+    known = np.asarray(deflate, dtype=complex)
+    for it in range(iterations + 1):
         f = qp(s)
+        ok = small | (np.abs(f) <= ROOT_BACKWARD_ERROR * qp.magnitude(s))
+        if ok.all() or it == iterations:
+            break
         df = qp.derivative(s)
+        if known.size:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                df = df - f * np.sum(1.0 / (s[..., None] - known), axis=-1)
         step = np.where(df != 0, f / np.where(df != 0, df, 1.0), 0.0)
         s = s - step
-        ok = np.abs(step) <= 1e-13 * np.maximum(1.0, np.abs(s))
-        if ok.all():
-            break
+        small = np.abs(step) <= 1e-13 * np.maximum(1.0, np.abs(s))
     return s, ok
+
+
+def _distinct_upper(roots: np.ndarray) -> list:
+    """Finite roots in the closed upper half plane (imaginary parts at rounding level
+    made 0), sorted by decreasing real part, near-duplicates (two starts that polish to
+    one root) merged."""
+    roots = roots[np.isfinite(roots)]
+    roots = np.where(np.abs(roots.imag) < 1e-10 * np.maximum(1, np.abs(roots)), roots.real, roots)
+    roots = roots[roots.imag >= 0]
+    out: list[complex] = []
+    for r in roots[np.argsort(-roots.real)]:
+        if all(abs(r - q) > 1e-8 * max(1.0, abs(r)) for q in out):
+            out.append(complex(r))
+    return out
+
+
+def _same_root(r: complex, q: complex) -> bool:
+    return abs(r - q) <= 1e-8 * max(1.0, abs(r))
+
+
+def polish_roots(terms, s0) -> np.ndarray:
+    """Roots of chi reached by Newton's method from the points s0 (e.g. the roots of a
+    nearby quasi-polynomial: tracking roots along a path of gains).
+
+    Parameters
+    ----------
+    terms : QuasiPolynomial or list of (delay, coeffs)
+    s0 : array_like of complex
+        Starting points.
+
+    Returns
+    -------
+    ndarray of complex
+        [1/s]; the distinct converged roots in the closed upper half plane, sorted by
+        decreasing real part.  Nothing is said about roots no start was near.
+
+    Notes
+    -----
+    A start that fails, or that reaches a root an earlier start reached (two real
+    roots that have just collided into a complex pair: Newton from a real point stays
+    real), or a complex start that reached a real root (a pair that has just split
+    into two real roots: the other one), is tried once more from
+    the start moved off the real axis, with Newton deflated by the roots found so
+    far (and their conjugates), so that it converges to another root.
+    """
+    qp = terms if isinstance(terms, QuasiPolynomial) else QuasiPolynomial.from_terms(terms)
+    s0 = np.atleast_1d(np.asarray(s0, dtype=complex))
+    roots, ok = _newton(qp, s0)
+    found: list[complex] = []
+    retry = []
+    for start, r, k in zip(s0, roots, ok):
+        r = complex(r.real, abs(r.imag))
+        if k and np.isfinite(r) and not any(_same_root(r, q) for q in found):
+            found.append(r)
+            if abs(start.imag) > 1e-10 * max(1.0, abs(start)) and r.imag == 0:
+                retry.append(start)          # a pair that split: its other real root
+        else:
+            retry.append(start)
+    for start in retry:
+        known = found + [q.conjugate() for q in found if q.imag != 0]
+        nudge = complex(start.real, abs(start.imag) + 1e-3 * (1.0 + abs(start)))
+        r, k = _newton(qp, np.array([nudge]), deflate=known)
+        r = complex(r[0].real, abs(r[0].imag))
+        if k[0] and np.isfinite(r) and not any(_same_root(r, q) for q in found):
+            found.append(r)
+    return np.array(_distinct_upper(np.array(found, dtype=complex)), dtype=complex)
 
 
 def rightmost_roots(terms, count: int = 8, N: int | None = None):
@@ -168,7 +275,9 @@ def rightmost_roots(terms, count: int = 8, N: int | None = None):
     Returns
     -------
     ndarray of complex
-        [1/s]; every entry is a Newton-polished root of chi itself.
+        [1/s]; every entry is a Newton-polished root of chi itself (the last Newton
+        step at rounding level, or the backward error at most
+        :data:`ROOT_BACKWARD_ERROR`, which keeps multiple and nearly multiple roots).
     """
     qp = terms if isinstance(terms, QuasiPolynomial) else QuasiPolynomial.from_terms(terms)
     if qp.max_delay == 0.0:
@@ -181,15 +290,7 @@ def rightmost_roots(terms, count: int = 8, N: int | None = None):
     ev = ev[ev.imag >= -1e-9]
     ev = ev[np.argsort(-ev.real)][: 3 * count]
     roots, ok = _newton(qp, ev)
-    roots = roots[ok & np.isfinite(roots)]
-    roots = np.where(np.abs(roots.imag) < 1e-10 * np.maximum(1, np.abs(roots)), roots.real, roots)
-    roots = roots[roots.imag >= 0]
-    # deduplicate (two eigenvalues may polish to one root)
-    out: list[complex] = []
-    for r in roots[np.argsort(-roots.real)]:
-        if all(abs(r - q) > 1e-8 * max(1.0, abs(r)) for q in out):
-            out.append(complex(r))
-    return np.array(out[:count], dtype=complex)
+    return np.array(_distinct_upper(roots[ok])[:count], dtype=complex)
 
 
 def spectral_abscissa(terms, N: int | None = None) -> float:

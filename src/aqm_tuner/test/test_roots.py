@@ -73,3 +73,23 @@ def test_polished_roots_are_roots_of_chi():
     # discretisation independence: a much finer collocation finds the same rightmost roots
     r2 = rightmost_roots(qp, count=6, N=60)
     np.testing.assert_allclose(r[:4], r2[:4], rtol=1e-10)
+
+
+def test_a_nearly_double_real_root_is_not_dropped():
+    """The decay-constrained optimum for N, C, Tp, q0 = 50, 300, 0.2, 100 and decay 1.2 has two
+    real roots 1.2e-4 apart on the line Re s = -1.2 (chi > 0, < 0, > 0 across them: an
+    independent bracket).  Newton's step there stays above rounding level (chi' is tiny) while
+    chi is zero to machine precision; the roots were dropped, and the spectral abscissa
+    reported as -1.5504 (the next pair) for the collocation degree 24 but not for 12."""
+    m = loop_model(50, 300, 0.2, 100)
+    qp = QuasiPolynomial.from_terms(m.quasi_polynomial(1.466823106350519, 1.871061364223051,
+                                                       0.8142202615816688))
+    real = lambda s: float(qp(np.array([s + 0j]))[0].real)  # noqa: E731
+    assert real(-1.21) > 0 and real(-1.2001) < 0 and real(-1.19) > 0   # two roots in (-1.21, -1.19)
+    for N in (12, 24, 40):
+        r = rightmost_roots(qp, count=4, N=N)
+        real_roots = np.sort(r[r.imag == 0].real)
+        assert real_roots.size == 2, (N, r)
+        assert -1.21 < real_roots[0] < -1.2001 < real_roots[1] < -1.19
+        assert np.all(np.abs(qp(real_roots + 0j)) <= 1e-12 * qp.magnitude(real_roots + 0j))
+        assert spectral_abscissa(qp, N=N) == pytest.approx(-1.2, abs=1e-6)
