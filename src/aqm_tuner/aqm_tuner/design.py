@@ -611,8 +611,48 @@ def _decay_constraints(model: LoopModel, sigma: float):
             ok = np.all(np.isfinite(g), axis=1)
             vals += list(near.real[ok] + target)
             grads += list(g.real[ok])
+        pair = _real_pair(roots, sigma + band)
+        if pair is not None:
+            # the two rightmost real roots: their mean, smooth through their collision into
+            # a complex pair (whose real part it then is)
+            vals.append(0.5 * (pair[0] + pair[1]) + target)
+            grads.append(0.5 * _pair_sum_gradient(parts, qp, roots, pair))
         return np.array(vals), np.array(grads)
     return cons
+
+
+def _real_pair(roots: np.ndarray, line: float):
+    """The two rightmost real roots if both are right of Re s = -line, else None."""
+    real = np.sort(roots[(roots.imag == 0) & (roots.real > -line)].real)[::-1]
+    return (float(real[0]), float(real[1])) if real.size >= 2 else None
+
+
+def _pair_sum_gradient(parts, qp: QuasiPolynomial, roots: np.ndarray, pair) -> np.ndarray:
+    """d (l1 + l2) / d (r0, r1, r2) for two real roots l1, l2 of chi.
+
+    Each root's gradient -(d chi / d r)(l) / chi'(l) grows without bound as the two
+    collide, their sum does not: it is -(1 / 2 pi j) times the contour integral of
+    (d chi / d r) / chi around a circle holding the two and no other root (the sum of
+    the roots inside is (1 / 2 pi j) times the integral of s chi' / chi; integrate by
+    parts), by the trapezoidal rule (spectrally accurate).  Far apart, the two
+    gradients are added directly.
+    """
+    a, b = pair
+    c, half = 0.5 * (a + b), 0.5 * abs(a - b)
+    others = np.array([r for r in np.concatenate([roots, np.conj(roots[roots.imag != 0])])
+                       if not (r.imag == 0 and r.real in pair)])
+    gap = float(np.min(np.abs(others - c))) if others.size else np.inf
+    if half > 0.2 * gap or half > 0.05 * (1 + abs(c)):
+        _, A0, A1, A2 = parts.evaluate(np.array([a + 0j, b + 0j]))
+        g = -np.stack([A0, A1, A2], axis=-1) / qp.derivative(np.array([a + 0j, b + 0j]))[:, None]
+        return g.real.sum(axis=0)
+    rho = max(4.0 * half, 1e-6 * (1 + abs(c)))
+    rho = min(rho, 0.5 * gap)
+    e = np.exp(2j * np.pi * (np.arange(64) + 0.5) / 64)
+    z = c + rho * e
+    _, A0, A1, A2 = parts.evaluate(z)
+    w = rho * e / qp(z)
+    return -np.array([np.mean(A0 * w).real, np.mean(A1 * w).real, np.mean(A2 * w).real])
 
 
 #: the largest relative change of N, C, Tp or q0 for which a retune warm-starts (``previous``)

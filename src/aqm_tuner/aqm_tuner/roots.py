@@ -82,19 +82,16 @@ class QuasiPolynomial:
 
     @cached_property
     def _derivative_terms(self):
-        """(h_k, p_k' - h_k p_k, |p_k|) per term: chi' and the terms' size without recomputing."""
-        out = []
-        for h, c in zip(self.delays, self.coeffs):
-            dc = np.polyder(c) if c.size > 1 else np.zeros(1)
-            out.append((h, np.polysub(dc, h * c), np.abs(c)))
-        return tuple(out)
+        """(h_k, p_k, p_k', |p_k|) per term: chi' and the terms' size without recomputing."""
+        return tuple((h, c, np.polyder(c) if c.size > 1 else np.zeros(1), np.abs(c))
+                     for h, c in zip(self.delays, self.coeffs))
 
     def derivative(self, s):
         """chi'(s) = sum_k (p_k'(s) - h_k p_k(s)) exp(-s h_k)."""
         s = np.asarray(s, dtype=complex)
         out = np.zeros_like(s)
-        for h, d, _ in self._derivative_terms:
-            out = out + np.polyval(d, s) * np.exp(-h * s)
+        for h, c, dc, _ in self._derivative_terms:
+            out = out + (np.polyval(dc, s) - h * np.polyval(c, s)) * np.exp(-h * s)
         return out
 
     def magnitude(self, s):
@@ -103,7 +100,7 @@ class QuasiPolynomial:
         s = np.asarray(s, dtype=complex)
         a = np.abs(s)
         out = np.zeros(s.shape)
-        for h, _, m in self._derivative_terms:
+        for h, _, _, m in self._derivative_terms:
             out = out + np.polyval(m, a) * np.exp(-h * s.real)
         return out
 
@@ -168,8 +165,8 @@ def _newton(qp: QuasiPolynomial, s0: np.ndarray, iterations: int = 30, deflate=(
     """Polish approximate roots by Newton on chi; returns (roots, converged mask).
 
     An iterate has converged when the last step is at rounding level, or when its
-    backward error |chi(s)| / (size of chi's terms at s) is at most
-    :data:`ROOT_BACKWARD_ERROR`: at a (nearly) multiple root chi' is tiny, so the
+    backward error |chi(s)| / (size of chi's terms at s) and that of the iterate before
+    are at most :data:`ROOT_BACKWARD_ERROR`: at a (nearly) multiple root chi' is tiny, so the
     step f / f' stays far above rounding level in relative terms while chi(s) itself
     is already zero to machine precision; such a root must not be dropped (it is
     often the rightmost one, e.g. the double real root on the line Re s = -sigma of
@@ -179,28 +176,37 @@ def _newton(qp: QuasiPolynomial, s0: np.ndarray, iterations: int = 30, deflate=(
     """
     s = np.array(s0, dtype=complex)
     small = np.zeros(s.shape, bool)
+    tiny = np.zeros(s.shape, bool)
     known = np.asarray(deflate, dtype=complex)
     for it in range(iterations + 1):
         f = qp(s)
-        ok = small | (np.abs(f) <= ROOT_BACKWARD_ERROR * qp.magnitude(s))
+        # a tiny residual counts from the second iterate on that has it: one more step
+        # from such a point lands on a simple root to rounding level
+        was, tiny = tiny, np.abs(f) <= ROOT_BACKWARD_ERROR * qp.magnitude(s)
+        ok = small | (tiny & was)
         if ok.all() or it == iterations:
             break
         df = qp.derivative(s)
         if known.size:
             with np.errstate(divide="ignore", invalid="ignore"):
                 df = df - f * np.sum(1.0 / (s[..., None] - known), axis=-1)
-        step = np.where(df != 0, f / np.where(df != 0, df, 1.0), 0.0)
+        with np.errstate(invalid="ignore"):           # a non-finite start stays non-finite
+            step = np.where(df != 0, f / np.where(df != 0, df, 1.0), 0.0)
         s = s - step
         small = np.abs(step) <= 1e-13 * np.maximum(1.0, np.abs(s))
     return s, ok
+
+
+def _real_at_rounding(roots: np.ndarray) -> np.ndarray:
+    """Imaginary parts at rounding level made 0."""
+    return np.where(np.abs(roots.imag) < 1e-10 * np.maximum(1, np.abs(roots)), roots.real, roots)
 
 
 def _distinct_upper(roots: np.ndarray) -> list:
     """Finite roots in the closed upper half plane (imaginary parts at rounding level
     made 0), sorted by decreasing real part, near-duplicates (two starts that polish to
     one root) merged."""
-    roots = roots[np.isfinite(roots)]
-    roots = np.where(np.abs(roots.imag) < 1e-10 * np.maximum(1, np.abs(roots)), roots.real, roots)
+    roots = _real_at_rounding(roots[np.isfinite(roots)])
     roots = roots[roots.imag >= 0]
     out: list[complex] = []
     for r in roots[np.argsort(-roots.real)]:
@@ -241,6 +247,7 @@ def polish_roots(terms, s0) -> np.ndarray:
     qp = terms if isinstance(terms, QuasiPolynomial) else QuasiPolynomial.from_terms(terms)
     s0 = np.atleast_1d(np.asarray(s0, dtype=complex))
     roots, ok = _newton(qp, s0)
+    roots = _real_at_rounding(roots)
     found: list[complex] = []
     retry = []
     for start, r, k in zip(s0, roots, ok):
@@ -255,7 +262,8 @@ def polish_roots(terms, s0) -> np.ndarray:
         known = found + [q.conjugate() for q in found if q.imag != 0]
         nudge = complex(start.real, abs(start.imag) + 1e-3 * (1.0 + abs(start)))
         r, k = _newton(qp, np.array([nudge]), deflate=known)
-        r = complex(r[0].real, abs(r[0].imag))
+        r = complex(_real_at_rounding(r)[0])
+        r = complex(r.real, abs(r.imag))
         if k[0] and np.isfinite(r) and not any(_same_root(r, q) for q in found):
             found.append(r)
     return np.array(_distinct_upper(np.array(found, dtype=complex)), dtype=complex)

@@ -186,3 +186,78 @@ def test_no_damping_cone_holds_every_root():
         far = r[np.argsort(np.abs(r))][-5:]            # by increasing |s|
         zeta = -far.real / np.abs(far)
         assert np.all(np.diff(zeta) < 0) and zeta[-1] < 0.1
+
+
+@pytest.mark.parametrize("kw", [{}, {"derivative_filter_tc": 0.05}])
+def test_tracked_decay_constraint_equals_the_collocated_one(kw, monkeypatch):
+    """The decay constraint tracks the roots near the line by Newton from one call to the
+    next (verified by the shifted count): along a path of gains through the sigma = 1.2
+    optimum (two real roots on the line, a complex pair that splits into two real roots),
+    its values and gradients equal those from the spectral collocation at every point, and
+    it collocates only at the first."""
+    import aqm_tuner.design as design_module
+    collocations = []
+
+    def counted(*a, **k):
+        collocations.append(1)
+        return rightmost_roots(*a, **k)
+
+    monkeypatch.setattr(design_module, "rightmost_roots", counted)
+    m = loop_model(*NOMINAL, **kw)
+    opt = np.array([1.466823106350519, 1.871061364223051, 0.8142202615816688])
+    end = max_decay(m).r.as_array()
+    tracked = design_module._decay_constraints(m, 1.2)
+    for t in np.linspace(-0.3, 0.9, 25):            # (not to the quadruple root itself)
+        x = opt + t * (end - opt)
+        n = len(collocations)
+        v, g = tracked(x)
+        tracked_calls = len(collocations) - n
+        v0, g0 = design_module._decay_constraints(m, 1.2)(x)      # a fresh one collocates
+        assert tracked_calls == (1 if t == -0.3 else 0), t
+        assert v.shape == v0.shape, (t, v, v0)
+        # (two nearly equal real roots are determined only to about sqrt(rounding))
+        np.testing.assert_allclose(v, v0, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(g, g0, rtol=1e-5, atol=1e-8)
+
+
+def test_pair_sum_gradient_is_smooth_through_the_collision():
+    """The constraint on two real roots near the line is their mean; its gradient (a contour
+    integral) equals central differences of the sum of the two roots, across gains where they
+    are real on one side and a complex pair on the other."""
+    from aqm_tuner.design import _pair_sum_gradient
+    m = loop_model(*NOMINAL)
+    x = np.array([1.466823106350519, 1.871061364223051, 0.8142202615816688])
+
+    def pair_sum(x):
+        r = roots_of(m, x, count=4)
+        near = r[np.abs(r + 1.2) < 0.05]
+        return sum(2 * v.real if v.imag > 0 else v.real for v in near), len(near)
+
+    qp = QuasiPolynomial.from_terms(m.quasi_polynomial(*x))
+    r = roots_of(m, x, count=4)
+    real = np.sort(r[r.imag == 0].real)[::-1]
+    g = _pair_sum_gradient(m.characteristic_parts(), qp, r, (real[0], real[1]))
+    shapes = set()
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        (sp, n_plus), (sm, n_minus) = pair_sum(x + e), pair_sum(x - e)
+        shapes.add((n_plus, n_minus))
+        assert (sp - sm) / 2e-6 == pytest.approx(g[k], rel=1e-5)
+    assert shapes >= {(1, 2), (2, 1)}                 # a pair on one side, two reals on the other
+
+
+def test_decay_design_at_a_double_real_root_reaches_the_optimum():
+    """At sigma = 1.2 the optimum has a double real root on the line (chi = chi' = 0 at
+    -sigma: a straight line of gains).  Without a constraint on the two real roots, every
+    start stalled where the guard stopped it (Psi 3.0929, 3.1174, 3.1742, 3.1076, 3.2646);
+    with their mean constrained, the starts agree, below the best point found on that line
+    by a scan (3.08653 at r1 = 1.91) plus the margin's cost."""
+    d = design(*NOMINAL, decay=1.2)
+    assert d.stable and d.certificate.decay_met
+    psis = [s.psi for s in d.search.starts if s.converged]
+    assert len(psis) >= 3 and max(psis) - min(psis) < 1e-5 * min(psis)
+    assert 3.0865 < d.psi < 3.0870
+    r = roots_of(loop_model(*NOMINAL), d.r.as_array(), count=4)
+    real = np.sort(r[r.imag == 0].real)
+    assert real.size >= 2 and np.all(np.abs(real[-2:] + 1.2) < 1e-3)     # the double root

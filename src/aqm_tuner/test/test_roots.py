@@ -5,8 +5,8 @@ import pytest
 from scipy.special import lambertw
 
 from aqm_tuner.linear_model import loop_model
-from aqm_tuner.roots import (QuasiPolynomial, count_rhp_roots, rhp_root_bound, rightmost_roots,
-                             spectral_abscissa)
+from aqm_tuner.roots import (QuasiPolynomial, count_rhp_roots, polish_roots, rhp_root_bound,
+                             rightmost_roots, spectral_abscissa)
 
 
 @pytest.mark.parametrize("a, h", [(1.0, 1.0), (0.5, 2.0), (3.0, 0.4), (1.7, 1.0)])
@@ -93,3 +93,20 @@ def test_a_nearly_double_real_root_is_not_dropped():
         assert -1.21 < real_roots[0] < -1.2001 < real_roots[1] < -1.19
         assert np.all(np.abs(qp(real_roots + 0j)) <= 1e-12 * qp.magnitude(real_roots + 0j))
         assert spectral_abscissa(qp, N=N) == pytest.approx(-1.2, abs=1e-6)
+
+
+def test_polish_roots_finds_both_roots_of_a_pair_that_split_or_merged():
+    """Tracking: from one complex start near the two real roots (a pair that has just split)
+    or from two starts on one root (a pair about to merge), Newton deflated by the root found
+    first reaches the other one."""
+    m = loop_model(50, 300, 0.2, 100)
+    qp = QuasiPolynomial.from_terms(m.quasi_polynomial(1.466823106350519, 1.871061364223051,
+                                                       0.8142202615816688))
+    ref = np.sort(rightmost_roots(qp, count=2).real)
+    for starts in ([-1.2 + 0.01j], [-1.20006, -1.20006], [-1.19, -1.19, -1.55 + 1.67j]):
+        r = polish_roots(qp, starts)
+        real = np.sort(r[r.imag == 0].real)
+        np.testing.assert_allclose(real, ref, rtol=1e-9)
+    r = polish_roots(qp, [-1.55 + 1.67j, -5.3 + 14j])
+    np.testing.assert_allclose(r, rightmost_roots(qp, count=4)[2:], rtol=1e-10)
+    assert polish_roots(qp, [np.nan]).size == 0
