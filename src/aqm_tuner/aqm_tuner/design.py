@@ -39,7 +39,7 @@ from .roots import QuasiPolynomial, polish_roots, rightmost_roots
 from .stability import (StabilityGuard, decide_unstable, ideal_companion, ideal_slice, ideal_slices,
                         nyquist_counts, r1_range)
 
-__all__ = ["DesignResult", "Certificate", "Evaluation", "SearchLog", "StartRun",
+__all__ = ["DesignResult", "Certificate", "Evaluation", "SearchLog", "StartRun", "NetworkDecay",
            "NotStabilisable", "design", "design_model", "evaluate", "certify",
            "slice_optimum", "min_psi_curve", "start_points", "pick_distinct", "point_box",
            "check_point", "POINT_BOX_FACTOR", "WARM_START_CHANGE"]
@@ -233,6 +233,7 @@ class DesignResult(_Certified):
     weights: Weights
     search: SearchLog = field(default_factory=lambda: SearchLog(0, 0))
     max_decay: MaxDecay | None = None
+    decay_networks: tuple = ()
 
     decay = _certificate_field(
         "decay", "The decay rate (float) [1/s] the design guarantees (0: plain stability).")
@@ -249,7 +250,38 @@ class DesignResult(_Certified):
             "weights": self.weights.to_dict(), "search": self.search.to_dict(),
             "max_decay": self.max_decay.sigma if self.max_decay else None,
             "max_decay_r": self.max_decay.r.to_dict() if self.max_decay else None,
-            "max_decay_method": self.max_decay.method if self.max_decay else None})
+            "max_decay_method": self.max_decay.method if self.max_decay else None,
+            "decay_networks": [n.to_dict() for n in self.decay_networks]})
+
+
+@dataclass(frozen=True)
+class NetworkDecay:
+    """The decay certificate of a design on one more network (:func:`design`
+    ``decay_networks``): the same gains (Kp, Ki, Kd) on that network's loop.
+
+    Attributes
+    ----------
+    N, C, Tp : float
+        The network [flows], [packets/s], [s] (q0 and the loop: the design's).
+    spectral_abscissa : float
+        Largest real part of its characteristic roots [1/s].
+    unstable_roots : int
+        Its closed-loop roots in the right half plane (Nyquist count; -1 undecided).
+    decay_roots : int
+        Its roots right of Re s = -decay (shifted argument principle; -1 undecided).
+    """
+
+    N: float
+    C: float
+    Tp: float
+    spectral_abscissa: float
+    unstable_roots: int
+    decay_roots: int
+
+    def to_dict(self) -> dict:
+        return {"N": self.N, "C": self.C, "Tp": self.Tp,
+                "spectral_abscissa": self.spectral_abscissa,
+                "unstable_roots": self.unstable_roots, "decay_roots": self.decay_roots}
 
 
 @dataclass(frozen=True)
@@ -409,15 +441,16 @@ def _slice_start_points(model: LoopModel, r1_low: float, r1_high: float,
 
 
 def _stable_best(model: LoopModel, X: np.ndarray, values: np.ndarray, want: int = 40,
-                 sigma: float = 0.0):
+                 sigma: float = 0.0, also=None):
     """Indices of the best (lowest ``values``) rows of X that are stable for ``model``
-    (and have every root left of Re s = -sigma when ``sigma`` > 0).
+    (and have every root left of Re s = -sigma when ``sigma`` > 0, and pass
+    ``also(rows) -> bool mask`` when given).
 
     For the ideal PID the start points lie inside certified polygons (all
     stable); otherwise they are checked in order of value, in chunks.
     """
     order = np.argsort(values)
-    if model.ideal and sigma == 0:
+    if model.ideal and sigma == 0 and also is None:
         return order[:want]
     keep = []
     for k in range(0, len(order), want):
@@ -427,6 +460,8 @@ def _stable_best(model: LoopModel, X: np.ndarray, values: np.ndarray, want: int 
             ok &= decide_unstable(model, X[idx]) == 0
         if sigma > 0:
             ok[ok] = shifted_counts(model, X[idx[ok]], sigma) == 0
+        if also is not None and ok.any():
+            ok[ok] = also(X[idx[ok]])
         keep += list(idx[ok])
         if len(keep) >= want:
             break
@@ -723,10 +758,76 @@ def _descend_from(model: LoopModel, wts: Weights, sigma: float, x0: np.ndarray, 
         max_decay=md)
 
 
+class _OtherNetwork:
+    """The decay constraint on one more network, in the design network's coordinates:
+    the same gains (Kp, Ki, Kd) map r -> (k r0, k r1, k (r2 - R0) + R0'), k = K' / K."""
+
+    def __init__(self, model: LoopModel, net, sigma: float):
+        N, C, Tp = (float(v) for v in net)
+        op = model.op
+        self.net = (N, C, Tp)
+        self.model = design_model(N, C, Tp, op.q0, coefficients=model.coefficients,
+                                  sample_period=model.sample_period, latency=model.latency,
+                                  derivative_filter_tc=model.derivative_filter_tc)
+        self.k = self.model.op.K / op.K
+        self.R0, self.R0e = op.R0, self.model.op.R0
+        self.sigma = sigma
+        self._cons = _decay_constraints(self.model, sigma)
+
+    def map(self, X):
+        X = np.array(X, dtype=float)
+        Y = self.k * X
+        Y[..., 2] = self.k * (X[..., 2] - self.R0) + self.R0e
+        return Y
+
+    def unmap(self, Y):
+        Y = np.array(Y, dtype=float)
+        X = Y / self.k
+        X[..., 2] = (Y[..., 2] - self.R0e) / self.k + self.R0
+        return X
+
+    def feasible(self, X) -> np.ndarray:
+        Y = np.atleast_2d(self.map(X))
+        ok = decide_unstable(self.model, Y) == 0
+        if ok.any():
+            ok[ok] = shifted_counts(self.model, Y[ok], self.sigma) == 0
+        return ok
+
+    def cons(self, x):
+        v, g = self._cons(self.map(x))
+        return v, self.k * np.asarray(g)             # chain rule: d map / d x = k I
+
+    def certify(self, x) -> NetworkDecay:
+        y = self.map(x)
+        qp = QuasiPolynomial.from_terms(self.model.quasi_polynomial(*y))
+        roots = rightmost_roots(qp, count=6)
+        return NetworkDecay(
+            N=self.net[0], C=self.net[1], Tp=self.net[2],
+            spectral_abscissa=float(np.max(roots.real)) if roots.size else -math.inf,
+            unstable_roots=int(decide_unstable(self.model, y[None, :])[0]),
+            decay_roots=int(shifted_counts(self.model, y[None, :], self.sigma)[0]))
+
+
+def _other_networks(model: LoopModel, sigma: float, decay_networks) -> list:
+    nets = [] if decay_networks is None else list(decay_networks)
+    if nets and not sigma > 0:
+        raise ValueError("decay_networks needs decay > 0: they are networks on which the decay "
+                         "rate must hold as well")
+    out = []
+    for net in nets:
+        try:
+            if len(net) != 3:
+                raise TypeError
+            out.append(_OtherNetwork(model, net, sigma))
+        except TypeError:
+            raise ValueError(f"decay_networks entry {net!r} is not (N, C, Tp)") from None
+    return out
+
+
 def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEFAULT_W2,
            sample_period: float = 0.0, latency: float = 0.0,
            derivative_filter_tc: float = 0.0, decay: float = 0.0,
-           starts: int = 3, previous=None) -> DesignResult:
+           starts: int = 3, previous=None, decay_networks=None) -> DesignResult:
     """The PID gains minimising Psi over all stabilising gains, certified.
 
     Parameters
@@ -758,6 +859,12 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
         of one local descent instead of the search over the whole region; the
         r1 range and the certificate are computed again as always.  Otherwise
         (or when its gains do not stabilise this network) the full search runs.
+    decay_networks : sequence of (N, C, Tp), optional
+        More networks (same q0 and loop) on which the same gains (Kp, Ki, Kd) must
+        place every root left of Re s = -decay too: a decay rate that holds where
+        the plant may really be, not only on the design network (Psi is still the
+        design network's).  Needs decay > 0; certified on each (the result's
+        ``decay_networks``); no warm start.
 
     Returns
     -------
@@ -786,8 +893,9 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     md = max_decay(model)
     if sigma > 0 and not sigma < md.sigma:
         raise _unreachable_decay(model, sigma, md)
+    others = _other_networks(model, sigma, decay_networks)
     lo, hi = r1r.low, r1r.high
-    warm = _warm_start_point(model, wts, sigma, previous, lo, hi)
+    warm = None if others else _warm_start_point(model, wts, sigma, previous, lo, hi)
     if warm is not None:
         res = _descend_from(model, wts, sigma, warm, lo, hi, t0, r1r, md)
         if res is not None:
@@ -799,21 +907,39 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     if sigma > 0:
         # the decay-constrained set is a neighbourhood of the max-decay PID (in it for every
         # sigma < max_decay): start points on the rays from it towards the stable set's
-        xs = md.r.as_array()
-        t = np.array([0.05, 0.1, 0.2, 0.35, 0.5, 0.7])
-        rays = xs[None, None, :] + t[None, :, None] * (X[:, None, :] - xs[None, None, :])
-        # and clouds around it at shrinking scales (fixed random seed: deterministic)
-        spread = np.ptp(X, axis=0)
+        # (and from the other networks' max-decay PIDs, in this network's coordinates)
+        plain_X = X
+        spread = np.ptp(plain_X, axis=0)
         gen = np.random.default_rng(0)
-        clouds = [xs + f * spread * gen.standard_normal((150, 3)) for f in (0.1, 0.03, 0.01, 0.003)]
-        X = np.vstack([X, xs[None, :], rays.reshape(-1, 3)] + clouds)
+        centres = [md.r.as_array()] + [o.unmap(max_decay(o.model).r.as_array()) for o in others]
+        t = np.array([0.05, 0.1, 0.2, 0.35, 0.5, 0.7])
+        extra = []
+        for xs in centres:
+            rays = xs[None, None, :] + t[None, :, None] * (plain_X[:, None, :] - xs[None, None, :])
+            # and clouds around it at shrinking scales (fixed random seed: deterministic)
+            clouds = [xs + f * spread * gen.standard_normal((150, 3))
+                      for f in (0.1, 0.03, 0.01, 0.003)]
+            extra += [xs[None, :], rays.reshape(-1, 3)] + clouds
+        X = np.vstack([plain_X] + extra)
         X = X[X[:, 0] > 0]
     R0 = model.op.R0
     gain_box = (float(np.max(np.abs(X[:, 0]))) * 1.5, float(np.max(np.abs(X[:, 1]))) * 1.2 + 1,
                 float(np.max(np.abs(X[:, 2] - R0))) * 1.5)
     ev = PsiEvaluator(model, wts, gain_box=gain_box)
     coarse = ev.psi_grid(X)
-    good = _stable_best(model, X, coarse, sigma=sigma)
+    def feasible_elsewhere(rows):
+        ok = np.ones(len(rows), bool)
+        for o in others:
+            ok[ok] = o.feasible(rows[ok])
+        return ok
+
+    good = _stable_best(model, X, coarse, sigma=sigma,
+                        also=feasible_elsewhere if others else None)
+    if good.size == 0 and others:
+        nets = ", ".join(f"(N = {o.net[0]:g}, C = {o.net[1]:g}, Tp = {o.net[2]:g})" for o in others)
+        raise NotStabilisable(f"decay = {sigma:g} 1/s is out of reach on the design network and "
+                              f"{nets} together: no start point places every root of all of them "
+                              f"left of Re s = -{sigma:g}")
     if good.size == 0:
         raise NotStabilisable(f"no start point in the stable r1 range "
                               f"[{lo:.6g}, {hi:.6g}] passed the stability test")
@@ -828,9 +954,17 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     def accept(x):
         if not guard.stable(x):
             return False
-        return sigma == 0 or shifted_counts(model, x, sigma)[0] == 0
+        return sigma == 0 or (shifted_counts(model, x, sigma)[0] == 0
+                              and all(o.feasible(x)[0] for o in others))
 
     cons = _decay_constraints(model, sigma) if sigma > 0 else None
+    if others:
+        own = cons
+
+        def cons(x):
+            parts_ = [own(x)] + [o.cons(x) for o in others]
+            return (np.concatenate([p[0] for p in parts_]),
+                    np.vstack([np.atleast_2d(p[1]) for p in parts_]))
     best = None
     runs = []
     for i in picks:
@@ -850,6 +984,14 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
             f"the optimum at r = {x.tolist()} failed certification: Nyquist count "
             f"{cert.unstable_roots}, spectral abscissa {cert.spectral_abscissa:.3g}, "
             f"roots right of -decay {cert.decay_roots}")
+    elsewhere = tuple(o.certify(x) for o in others)
+    for nd in elsewhere:
+        if not (nd.unstable_roots == 0 and nd.decay_roots == 0
+                and nd.spectral_abscissa <= -sigma):
+            raise NotStabilisable(
+                f"the optimum at r = {x.tolist()} failed the decay certificate on N = "
+                f"{nd.N:g}, C = {nd.C:g}, Tp = {nd.Tp:g}: spectral abscissa "
+                f"{nd.spectral_abscissa:.3g}, roots right of -decay {nd.decay_roots}")
     r = NormalisedGains.of(x)
     return DesignResult(
         operating_point=model.op, r=r, gains=Gains.from_r(r, model.op), certificate=cert,
@@ -858,7 +1000,7 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
         seconds=time.perf_counter() - t0, coefficients=model.coefficients, loop=model.to_dict(),
         weights=wts,
         search=SearchLog(slices=len(r1r.slices), start_points=int(len(X)), starts=tuple(runs)),
-        max_decay=md)
+        max_decay=md, decay_networks=elsewhere)
 
 
 def evaluate(r0, r1, r2, N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1,

@@ -261,3 +261,35 @@ def test_decay_design_at_a_double_real_root_reaches_the_optimum():
     r = roots_of(loop_model(*NOMINAL), d.r.as_array(), count=4)
     real = np.sort(r[r.imag == 0].real)
     assert real.size >= 2 and np.all(np.abs(real[-2:] + 1.2) < 1e-3)     # the double root
+
+
+def test_decay_on_more_networks_is_certified_on_each():
+    """decay_networks: the same gains (Kp, Ki, Kd) place every root left of -sigma on the
+    paper's real plant too (checked on its own loop model by the roots and the shifted count),
+    which the plain optimum does not (its real-plant abscissa is about -0.3)."""
+    real = (40, 250, 0.3)
+    d = design(*NOMINAL, decay=0.6, decay_networks=[real])
+    assert d.stable and d.certificate.decay_met and d.spectral_abscissa <= -0.6
+    (nd,) = d.decay_networks
+    assert (nd.N, nd.C, nd.Tp) == real and nd.unstable_roots == 0 and nd.decay_roots == 0
+    mr = loop_model(*real, NOMINAL[3])
+    g = d.gains
+    op = mr.op
+    xr = (op.K * g.Ki, op.K * g.Kp, op.K * g.Kd + op.R0)
+    assert abscissa(mr, xr) == pytest.approx(nd.spectral_abscissa, abs=1e-9)
+    assert -0.61 < nd.spectral_abscissa <= -0.6                     # active: on the line
+    assert shifted_counts(mr, xr, 0.6)[0] == 0 and shifted_counts(mr, xr, 0.62)[0] > 0
+    g0 = design(*NOMINAL).gains
+    assert abscissa(mr, (op.K * g0.Ki, op.K * g0.Kp, op.K * g0.Kd + op.R0)) > -0.35
+    assert d.to_dict()["decay_networks"][0]["decay_roots"] == 0
+
+
+def test_decay_networks_bad_input():
+    with pytest.raises(ValueError, match="decay_networks needs decay > 0"):
+        design(*NOMINAL, decay_networks=[(40, 250, 0.3)])
+    with pytest.raises(ValueError, match=r"decay_networks entry \(40, 250\) is not \(N, C, Tp\)"):
+        design(*NOMINAL, decay=0.5, decay_networks=[(40, 250)])
+    with pytest.raises(ValueError, match="N"):
+        design(*NOMINAL, decay=0.5, decay_networks=[(-1, 250, 0.3)])
+    with pytest.raises(NotStabilisable, match="out of reach on the design network and"):
+        design(*NOMINAL, decay=0.9, decay_networks=[(40, 250, 0.3)])
