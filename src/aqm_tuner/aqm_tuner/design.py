@@ -690,6 +690,17 @@ def _pair_sum_gradient(parts, qp: QuasiPolynomial, roots: np.ndarray, pair) -> n
     return -np.array([np.mean(A0 * w).real, np.mean(A1 * w).real, np.mean(A2 * w).real])
 
 
+#: iterations of one local descent: plain, and decay-constrained (near max_decay the set is a
+#: thin neighbourhood of the max-decay PID, and the descent along it takes 120-140
+#: iterations: sigma = 1.4 and 1.5 for the paper's network and the tuner's loop)
+MAX_ITERATIONS = 80
+MAX_ITERATIONS_DECAY = 300
+
+
+def _max_iterations(sigma: float) -> int:
+    return MAX_ITERATIONS if sigma == 0 else MAX_ITERATIONS_DECAY
+
+
 #: the largest relative change of N, C, Tp or q0 for which a retune warm-starts (``previous``)
 WARM_START_CHANGE = 0.25
 
@@ -741,7 +752,8 @@ def _descend_from(model: LoopModel, wts: Weights, sigma: float, x0: np.ndarray, 
     scale = np.array(gain_box) / 2.0
     res = minimise_psi(ev, x0, lower=(1e-12, lo, -np.inf), upper=(np.inf, hi, np.inf),
                        accept=accept, scale=scale,
-                       constraints=_decay_constraints(model, sigma) if sigma > 0 else None)
+                       constraints=_decay_constraints(model, sigma) if sigma > 0 else None,
+                       max_iterations=_max_iterations(sigma))
     cert = certify(model, res.x, ev, decay=sigma)
     if not (cert.stable and cert.decay_met and res.converged):
         return None
@@ -970,7 +982,7 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     for i in picks:
         join = None if best is None else (best.x, best.psi.psi)
         res = minimise_psi(ev, X[i], lower=lower, upper=upper, accept=accept, scale=scale,
-                           constraints=cons, join=join)
+                           constraints=cons, join=join, max_iterations=_max_iterations(sigma))
         runs.append(StartRun(start=NormalisedGains.of(X[i]), start_psi_grid=float(coarse[i]),
                              x=NormalisedGains.of(res.x), psi=res.psi.psi,
                              iterations=res.iterations, converged=res.converged,

@@ -293,3 +293,13 @@ def test_decay_networks_bad_input():
         design(*NOMINAL, decay=0.5, decay_networks=[(-1, 250, 0.3)])
     with pytest.raises(NotStabilisable, match="out of reach on the design network and"):
         design(*NOMINAL, decay=0.9, decay_networks=[(40, 250, 0.3)])
+
+
+def test_decay_design_near_max_decay_converges():
+    """Near max_decay the set is a thin neighbourhood of the max-decay PID; the descent takes
+    more than the plain limit of 80 iterations (it used to stop there, unconverged, at Psi
+    4.0195 for sigma = 1.5, above 3.9946 for 1.4 although the sets are nested)."""
+    d14, d15 = design(*NOMINAL, decay=1.4), design(*NOMINAL, decay=1.5)
+    for d in (d14, d15):
+        assert d.certificate.decay_met and all(s.converged for s in d.search.starts)
+    assert d14.psi < d15.psi < 3.5
