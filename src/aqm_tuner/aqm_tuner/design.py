@@ -35,11 +35,11 @@ from .geometry import is_convex, polygon_centroid
 from .linear_model import Gains, LoopModel, NormalisedGains, OperatingPoint, loop_model, r_from_gains
 from .margins import Margins, margins as loop_margins
 from .minimax import minimise_psi
-from .roots import QuasiPolynomial, rightmost_roots
+from .roots import QuasiPolynomial, polish_roots, rightmost_roots
 from .stability import (StabilityGuard, decide_unstable, ideal_companion, ideal_slice, ideal_slices,
                         nyquist_counts, r1_range)
 
-__all__ = ["DesignResult", "Certificate", "Evaluation", "SearchLog", "StartRun",
+__all__ = ["DesignResult", "Certificate", "Evaluation", "SearchLog", "StartRun", "NetworkDecay",
            "NotStabilisable", "design", "design_model", "evaluate", "certify",
            "slice_optimum", "min_psi_curve", "start_points", "pick_distinct", "point_box",
            "check_point", "POINT_BOX_FACTOR", "WARM_START_CHANGE"]
@@ -233,6 +233,7 @@ class DesignResult(_Certified):
     weights: Weights
     search: SearchLog = field(default_factory=lambda: SearchLog(0, 0))
     max_decay: MaxDecay | None = None
+    decay_networks: tuple = ()
 
     decay = _certificate_field(
         "decay", "The decay rate (float) [1/s] the design guarantees (0: plain stability).")
@@ -249,7 +250,38 @@ class DesignResult(_Certified):
             "weights": self.weights.to_dict(), "search": self.search.to_dict(),
             "max_decay": self.max_decay.sigma if self.max_decay else None,
             "max_decay_r": self.max_decay.r.to_dict() if self.max_decay else None,
-            "max_decay_method": self.max_decay.method if self.max_decay else None})
+            "max_decay_method": self.max_decay.method if self.max_decay else None,
+            "decay_networks": [n.to_dict() for n in self.decay_networks]})
+
+
+@dataclass(frozen=True)
+class NetworkDecay:
+    """The decay certificate of a design on one more network (:func:`design`
+    ``decay_networks``): the same gains (Kp, Ki, Kd) on that network's loop.
+
+    Attributes
+    ----------
+    N, C, Tp : float
+        The network [flows], [packets/s], [s] (q0 and the loop: the design's).
+    spectral_abscissa : float
+        Largest real part of its characteristic roots [1/s].
+    unstable_roots : int
+        Its closed-loop roots in the right half plane (Nyquist count; -1 undecided).
+    decay_roots : int
+        Its roots right of Re s = -decay (shifted argument principle; -1 undecided).
+    """
+
+    N: float
+    C: float
+    Tp: float
+    spectral_abscissa: float
+    unstable_roots: int
+    decay_roots: int
+
+    def to_dict(self) -> dict:
+        return {"N": self.N, "C": self.C, "Tp": self.Tp,
+                "spectral_abscissa": self.spectral_abscissa,
+                "unstable_roots": self.unstable_roots, "decay_roots": self.decay_roots}
 
 
 @dataclass(frozen=True)
@@ -409,15 +441,16 @@ def _slice_start_points(model: LoopModel, r1_low: float, r1_high: float,
 
 
 def _stable_best(model: LoopModel, X: np.ndarray, values: np.ndarray, want: int = 40,
-                 sigma: float = 0.0):
+                 sigma: float = 0.0, also=None):
     """Indices of the best (lowest ``values``) rows of X that are stable for ``model``
-    (and have every root left of Re s = -sigma when ``sigma`` > 0).
+    (and have every root left of Re s = -sigma when ``sigma`` > 0, and pass
+    ``also(rows) -> bool mask`` when given).
 
     For the ideal PID the start points lie inside certified polygons (all
     stable); otherwise they are checked in order of value, in chunks.
     """
     order = np.argsort(values)
-    if model.ideal and sigma == 0:
+    if model.ideal and sigma == 0 and also is None:
         return order[:want]
     keep = []
     for k in range(0, len(order), want):
@@ -427,6 +460,8 @@ def _stable_best(model: LoopModel, X: np.ndarray, values: np.ndarray, want: int 
             ok &= decide_unstable(model, X[idx]) == 0
         if sigma > 0:
             ok[ok] = shifted_counts(model, X[idx[ok]], sigma) == 0
+        if also is not None and ok.any():
+            ok[ok] = also(X[idx[ok]])
         keep += list(idx[ok])
         if len(keep) >= want:
             break
@@ -543,6 +578,17 @@ def _decay_constraints(model: LoopModel, sigma: float):
     root is simple (real roots, which collide into pairs with infinite gradients,
     need no constraint of their own).  The margin keeps the iterates strictly
     inside, where the argument-principle guard decides.
+
+    The roots near the line (Re s > -sigma - band) are tracked from one call to
+    the next (the descent's iterates are close): Newton from the previous call's
+    roots (:func:`aqm_tuner.roots.polish_roots`), accepted when the distinct roots it
+    finds right of -sigma - band are as many (conjugates counted twice) as the
+    argument principle on that line counts (:func:`aqm_tuner.decay.shifted_counts`):
+    then they are all the roots there, each simple.  Otherwise (a root entered the
+    band from the left, two collided, Newton failed) the spectral collocation
+    (:func:`aqm_tuner.roots.rightmost_roots`) is computed again.  Tracking gives the
+    collocation's roots to Newton precision at a fraction of its cost (the collocation
+    matrix is n (N + 1) = 100 wide with a derivative filter).
     """
     parts = model.characteristic_parts()
     band = 0.5 * max(sigma, 0.1)
@@ -551,13 +597,48 @@ def _decay_constraints(model: LoopModel, sigma: float):
     R0 = model.op.R0
     lin = np.array([A00, A10, A20])
     lin_scale = float(np.max(np.abs(lin)))
+    tracked = [None]                       # the previous call's roots (None: collocate)
+    count = 6
+
+    # the collocation degree whose matrix n (N + 1) stays at most 72 wide: its eigenvalues
+    # cost a few ms, while a 100-wide one (N = 24 with a derivative filter, n = 4) takes
+    # 80-180 ms on a loaded machine (the BLAS goes multi-threaded above about 90)
+    steer_N = max(12, 72 // QuasiPolynomial.from_terms(model.quasi_polynomial(1.0, 0.0, 0.0)).degree
+                  - 1)
+
+    def complete(x, r) -> bool:
+        """Are the roots r all the roots right of some line Re s = -sc, sc in
+        [sigma + band, sigma + 2 band] (then all those of the band)?  The line is
+        put in the widest gap between the real parts of r (the argument principle is
+        cheap away from roots)."""
+        edges = np.sort(np.concatenate([[sigma + band, sigma + 2 * band],
+                                        -r.real[(-r.real > sigma + band)
+                                                & (-r.real < sigma + 2 * band)]]))
+        k = int(np.argmax(np.diff(edges)))
+        sc = 0.5 * (edges[k] + edges[k + 1])
+        inside = r[r.real > -sc]
+        n = int(np.sum(np.where(inside.imag > 0, 2, 1)))
+        return n == int(shifted_counts(model, np.asarray(x, float), sc)[0])
+
+    def band_roots(x, qp):
+        if tracked[0] is not None:
+            r = polish_roots(qp, tracked[0])[:count]
+            if complete(x, r):
+                tracked[0] = r
+                return r
+        for N in (steer_N, None):          # a small collocation first, verified likewise
+            r = rightmost_roots(qp, count=count, N=N)
+            if N is None or complete(x, r):
+                break
+        tracked[0] = r
+        return r
 
     def cons(x):
         # (i): -chi(-sigma (1 + margin)) <= 0, scaled
         c_lin = -(F0 + lin @ np.array([x[0], x[1], x[2] - R0])) / lin_scale
         vals, grads = [c_lin], [-lin / lin_scale]
         qp = QuasiPolynomial.from_terms(model.quasi_polynomial(*x))
-        roots = rightmost_roots(qp, count=6)
+        roots = band_roots(x, qp)
         near = roots[(roots.real > -sigma - band) & (roots.imag > 1e-6 * (1 + np.abs(roots)))]
         if near.size:
             _, A0, A1, A2 = parts.evaluate(near)
@@ -565,8 +646,59 @@ def _decay_constraints(model: LoopModel, sigma: float):
             ok = np.all(np.isfinite(g), axis=1)
             vals += list(near.real[ok] + target)
             grads += list(g.real[ok])
+        pair = _real_pair(roots, sigma + band)
+        if pair is not None:
+            # the two rightmost real roots: their mean, smooth through their collision into
+            # a complex pair (whose real part it then is)
+            vals.append(0.5 * (pair[0] + pair[1]) + target)
+            grads.append(0.5 * _pair_sum_gradient(parts, qp, roots, pair))
         return np.array(vals), np.array(grads)
     return cons
+
+
+def _real_pair(roots: np.ndarray, line: float):
+    """The two rightmost real roots if both are right of Re s = -line, else None."""
+    real = np.sort(roots[(roots.imag == 0) & (roots.real > -line)].real)[::-1]
+    return (float(real[0]), float(real[1])) if real.size >= 2 else None
+
+
+def _pair_sum_gradient(parts, qp: QuasiPolynomial, roots: np.ndarray, pair) -> np.ndarray:
+    """d (l1 + l2) / d (r0, r1, r2) for two real roots l1, l2 of chi.
+
+    Each root's gradient -(d chi / d r)(l) / chi'(l) grows without bound as the two
+    collide, their sum does not: it is -(1 / 2 pi j) times the contour integral of
+    (d chi / d r) / chi around a circle holding the two and no other root (the sum of
+    the roots inside is (1 / 2 pi j) times the integral of s chi' / chi; integrate by
+    parts), by the trapezoidal rule (spectrally accurate).  Far apart, the two
+    gradients are added directly.
+    """
+    a, b = pair
+    c, half = 0.5 * (a + b), 0.5 * abs(a - b)
+    others = np.array([r for r in np.concatenate([roots, np.conj(roots[roots.imag != 0])])
+                       if not (r.imag == 0 and r.real in pair)])
+    gap = float(np.min(np.abs(others - c))) if others.size else np.inf
+    if half > 0.2 * gap or half > 0.05 * (1 + abs(c)):
+        _, A0, A1, A2 = parts.evaluate(np.array([a + 0j, b + 0j]))
+        g = -np.stack([A0, A1, A2], axis=-1) / qp.derivative(np.array([a + 0j, b + 0j]))[:, None]
+        return g.real.sum(axis=0)
+    rho = max(4.0 * half, 1e-6 * (1 + abs(c)))
+    rho = min(rho, 0.5 * gap)
+    e = np.exp(2j * np.pi * (np.arange(64) + 0.5) / 64)
+    z = c + rho * e
+    _, A0, A1, A2 = parts.evaluate(z)
+    w = rho * e / qp(z)
+    return -np.array([np.mean(A0 * w).real, np.mean(A1 * w).real, np.mean(A2 * w).real])
+
+
+#: iterations of one local descent: plain, and decay-constrained (near max_decay the set is a
+#: thin neighbourhood of the max-decay PID, and the descent along it takes 120-140
+#: iterations: sigma = 1.4 and 1.5 for the paper's network and the tuner's loop)
+MAX_ITERATIONS = 80
+MAX_ITERATIONS_DECAY = 300
+
+
+def _max_iterations(sigma: float) -> int:
+    return MAX_ITERATIONS if sigma == 0 else MAX_ITERATIONS_DECAY
 
 
 #: the largest relative change of N, C, Tp or q0 for which a retune warm-starts (``previous``)
@@ -620,7 +752,8 @@ def _descend_from(model: LoopModel, wts: Weights, sigma: float, x0: np.ndarray, 
     scale = np.array(gain_box) / 2.0
     res = minimise_psi(ev, x0, lower=(1e-12, lo, -np.inf), upper=(np.inf, hi, np.inf),
                        accept=accept, scale=scale,
-                       constraints=_decay_constraints(model, sigma) if sigma > 0 else None)
+                       constraints=_decay_constraints(model, sigma) if sigma > 0 else None,
+                       max_iterations=_max_iterations(sigma))
     cert = certify(model, res.x, ev, decay=sigma)
     if not (cert.stable and cert.decay_met and res.converged):
         return None
@@ -637,10 +770,76 @@ def _descend_from(model: LoopModel, wts: Weights, sigma: float, x0: np.ndarray, 
         max_decay=md)
 
 
+class _OtherNetwork:
+    """The decay constraint on one more network, in the design network's coordinates:
+    the same gains (Kp, Ki, Kd) map r -> (k r0, k r1, k (r2 - R0) + R0'), k = K' / K."""
+
+    def __init__(self, model: LoopModel, net, sigma: float):
+        N, C, Tp = (float(v) for v in net)
+        op = model.op
+        self.net = (N, C, Tp)
+        self.model = design_model(N, C, Tp, op.q0, coefficients=model.coefficients,
+                                  sample_period=model.sample_period, latency=model.latency,
+                                  derivative_filter_tc=model.derivative_filter_tc)
+        self.k = self.model.op.K / op.K
+        self.R0, self.R0e = op.R0, self.model.op.R0
+        self.sigma = sigma
+        self._cons = _decay_constraints(self.model, sigma)
+
+    def map(self, X):
+        X = np.array(X, dtype=float)
+        Y = self.k * X
+        Y[..., 2] = self.k * (X[..., 2] - self.R0) + self.R0e
+        return Y
+
+    def unmap(self, Y):
+        Y = np.array(Y, dtype=float)
+        X = Y / self.k
+        X[..., 2] = (Y[..., 2] - self.R0e) / self.k + self.R0
+        return X
+
+    def feasible(self, X) -> np.ndarray:
+        Y = np.atleast_2d(self.map(X))
+        ok = decide_unstable(self.model, Y) == 0
+        if ok.any():
+            ok[ok] = shifted_counts(self.model, Y[ok], self.sigma) == 0
+        return ok
+
+    def cons(self, x):
+        v, g = self._cons(self.map(x))
+        return v, self.k * np.asarray(g)             # chain rule: d map / d x = k I
+
+    def certify(self, x) -> NetworkDecay:
+        y = self.map(x)
+        qp = QuasiPolynomial.from_terms(self.model.quasi_polynomial(*y))
+        roots = rightmost_roots(qp, count=6)
+        return NetworkDecay(
+            N=self.net[0], C=self.net[1], Tp=self.net[2],
+            spectral_abscissa=float(np.max(roots.real)) if roots.size else -math.inf,
+            unstable_roots=int(decide_unstable(self.model, y[None, :])[0]),
+            decay_roots=int(shifted_counts(self.model, y[None, :], self.sigma)[0]))
+
+
+def _other_networks(model: LoopModel, sigma: float, decay_networks) -> list:
+    nets = [] if decay_networks is None else list(decay_networks)
+    if nets and not sigma > 0:
+        raise ValueError("decay_networks needs decay > 0: they are networks on which the decay "
+                         "rate must hold as well")
+    out = []
+    for net in nets:
+        try:
+            if len(net) != 3:
+                raise TypeError
+            out.append(_OtherNetwork(model, net, sigma))
+        except TypeError:
+            raise ValueError(f"decay_networks entry {net!r} is not (N, C, Tp)") from None
+    return out
+
+
 def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEFAULT_W2,
            sample_period: float = 0.0, latency: float = 0.0,
            derivative_filter_tc: float = 0.0, decay: float = 0.0,
-           starts: int = 3, previous=None) -> DesignResult:
+           starts: int = 3, previous=None, decay_networks=None) -> DesignResult:
     """The PID gains minimising Psi over all stabilising gains, certified.
 
     Parameters
@@ -672,6 +871,12 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
         of one local descent instead of the search over the whole region; the
         r1 range and the certificate are computed again as always.  Otherwise
         (or when its gains do not stabilise this network) the full search runs.
+    decay_networks : sequence of (N, C, Tp), optional
+        More networks (same q0 and loop) on which the same gains (Kp, Ki, Kd) must
+        place every root left of Re s = -decay too: a decay rate that holds where
+        the plant may really be, not only on the design network (Psi is still the
+        design network's).  Needs decay > 0; certified on each (the result's
+        ``decay_networks``); no warm start.
 
     Returns
     -------
@@ -700,8 +905,9 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     md = max_decay(model)
     if sigma > 0 and not sigma < md.sigma:
         raise _unreachable_decay(model, sigma, md)
+    others = _other_networks(model, sigma, decay_networks)
     lo, hi = r1r.low, r1r.high
-    warm = _warm_start_point(model, wts, sigma, previous, lo, hi)
+    warm = None if others else _warm_start_point(model, wts, sigma, previous, lo, hi)
     if warm is not None:
         res = _descend_from(model, wts, sigma, warm, lo, hi, t0, r1r, md)
         if res is not None:
@@ -713,21 +919,39 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     if sigma > 0:
         # the decay-constrained set is a neighbourhood of the max-decay PID (in it for every
         # sigma < max_decay): start points on the rays from it towards the stable set's
-        xs = md.r.as_array()
-        t = np.array([0.05, 0.1, 0.2, 0.35, 0.5, 0.7])
-        rays = xs[None, None, :] + t[None, :, None] * (X[:, None, :] - xs[None, None, :])
-        # and clouds around it at shrinking scales (fixed random seed: deterministic)
-        spread = np.ptp(X, axis=0)
+        # (and from the other networks' max-decay PIDs, in this network's coordinates)
+        plain_X = X
+        spread = np.ptp(plain_X, axis=0)
         gen = np.random.default_rng(0)
-        clouds = [xs + f * spread * gen.standard_normal((150, 3)) for f in (0.1, 0.03, 0.01, 0.003)]
-        X = np.vstack([X, xs[None, :], rays.reshape(-1, 3)] + clouds)
+        centres = [md.r.as_array()] + [o.unmap(max_decay(o.model).r.as_array()) for o in others]
+        t = np.array([0.05, 0.1, 0.2, 0.35, 0.5, 0.7])
+        extra = []
+        for xs in centres:
+            rays = xs[None, None, :] + t[None, :, None] * (plain_X[:, None, :] - xs[None, None, :])
+            # and clouds around it at shrinking scales (fixed random seed: deterministic)
+            clouds = [xs + f * spread * gen.standard_normal((150, 3))
+                      for f in (0.1, 0.03, 0.01, 0.003)]
+            extra += [xs[None, :], rays.reshape(-1, 3)] + clouds
+        X = np.vstack([plain_X] + extra)
         X = X[X[:, 0] > 0]
     R0 = model.op.R0
     gain_box = (float(np.max(np.abs(X[:, 0]))) * 1.5, float(np.max(np.abs(X[:, 1]))) * 1.2 + 1,
                 float(np.max(np.abs(X[:, 2] - R0))) * 1.5)
     ev = PsiEvaluator(model, wts, gain_box=gain_box)
     coarse = ev.psi_grid(X)
-    good = _stable_best(model, X, coarse, sigma=sigma)
+    def feasible_elsewhere(rows):
+        ok = np.ones(len(rows), bool)
+        for o in others:
+            ok[ok] = o.feasible(rows[ok])
+        return ok
+
+    good = _stable_best(model, X, coarse, sigma=sigma,
+                        also=feasible_elsewhere if others else None)
+    if good.size == 0 and others:
+        nets = ", ".join(f"(N = {o.net[0]:g}, C = {o.net[1]:g}, Tp = {o.net[2]:g})" for o in others)
+        raise NotStabilisable(f"decay = {sigma:g} 1/s is out of reach on the design network and "
+                              f"{nets} together: no start point places every root of all of them "
+                              f"left of Re s = -{sigma:g}")
     if good.size == 0:
         raise NotStabilisable(f"no start point in the stable r1 range "
                               f"[{lo:.6g}, {hi:.6g}] passed the stability test")
@@ -742,15 +966,23 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
     def accept(x):
         if not guard.stable(x):
             return False
-        return sigma == 0 or shifted_counts(model, x, sigma)[0] == 0
+        return sigma == 0 or (shifted_counts(model, x, sigma)[0] == 0
+                              and all(o.feasible(x)[0] for o in others))
 
     cons = _decay_constraints(model, sigma) if sigma > 0 else None
+    if others:
+        own = cons
+
+        def cons(x):
+            parts_ = [own(x)] + [o.cons(x) for o in others]
+            return (np.concatenate([p[0] for p in parts_]),
+                    np.vstack([np.atleast_2d(p[1]) for p in parts_]))
     best = None
     runs = []
     for i in picks:
         join = None if best is None else (best.x, best.psi.psi)
         res = minimise_psi(ev, X[i], lower=lower, upper=upper, accept=accept, scale=scale,
-                           constraints=cons, join=join)
+                           constraints=cons, join=join, max_iterations=_max_iterations(sigma))
         runs.append(StartRun(start=NormalisedGains.of(X[i]), start_psi_grid=float(coarse[i]),
                              x=NormalisedGains.of(res.x), psi=res.psi.psi,
                              iterations=res.iterations, converged=res.converged,
@@ -764,6 +996,14 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
             f"the optimum at r = {x.tolist()} failed certification: Nyquist count "
             f"{cert.unstable_roots}, spectral abscissa {cert.spectral_abscissa:.3g}, "
             f"roots right of -decay {cert.decay_roots}")
+    elsewhere = tuple(o.certify(x) for o in others)
+    for nd in elsewhere:
+        if not (nd.unstable_roots == 0 and nd.decay_roots == 0
+                and nd.spectral_abscissa <= -sigma):
+            raise NotStabilisable(
+                f"the optimum at r = {x.tolist()} failed the decay certificate on N = "
+                f"{nd.N:g}, C = {nd.C:g}, Tp = {nd.Tp:g}: spectral abscissa "
+                f"{nd.spectral_abscissa:.3g}, roots right of -decay {nd.decay_roots}")
     r = NormalisedGains.of(x)
     return DesignResult(
         operating_point=model.op, r=r, gains=Gains.from_r(r, model.op), certificate=cert,
@@ -772,7 +1012,7 @@ def design(N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1, w2=DEF
         seconds=time.perf_counter() - t0, coefficients=model.coefficients, loop=model.to_dict(),
         weights=wts,
         search=SearchLog(slices=len(r1r.slices), start_points=int(len(X)), starts=tuple(runs)),
-        max_decay=md)
+        max_decay=md, decay_networks=elsewhere)
 
 
 def evaluate(r0, r1, r2, N, C, Tp, q0, *, coefficients: str = "derived", w1=DEFAULT_W1,
