@@ -71,6 +71,16 @@ def _network_value(spec: ParamSpec):
     return parse
 
 
+def _decay_network(text: str) -> tuple[float, float, float]:
+    """``N,C,Tp``: a further network on which the decay rate must hold, each value
+    validated by the tuner's parameter spec of that name."""
+    parts = [v for v in text.replace(",", " ").split()]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(
+            f"decay-network = {text!r} must be three numbers N,C,Tp (flows, packets/s, s)")
+    return tuple(_typed(_TUNER[name])(v) for name, v in zip(("N", "C", "Tp"), parts))
+
+
 def _coeffs(spec: ParamSpec):
     """Comma-separated coefficients, validated by the tuner's parameter spec (range, length)."""
     name = spec.name.replace("_", "-")
@@ -127,6 +137,12 @@ def _add_common(p: argparse.ArgumentParser, verb: str) -> None:
                              "region": "also the set placing every root left of Re s = -SIGMA "
                                        "[1/s], beside the stable region",
                              "evaluate": "also certify the decay rate SIGMA [1/s]"}[verb])
+    if verb == "design":
+        p.add_argument("--decay-network", dest="decay_networks", type=_decay_network, action="append",
+                       default=[], metavar="N,C,Tp",
+                       help="a further network (flows, packets/s, s) on which the same gains must "
+                            "place every root left of Re s = -SIGMA too, certified on each "
+                            "(repeatable; needs --decay > 0), e.g. the real plant 40,250,0.3")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 
 
@@ -200,7 +216,11 @@ def _run_design(args) -> int:
             raise ValueError(f"--decay {_decay(args):g} with a box of networks is not supported: "
                              "give one network (or --decay 0)")
         return _run_robust(args)
-    res = design(*_net(args), **_kwargs(args), decay=_decay(args))
+    if args.decay_networks and not _decay(args) > 0:
+        raise ValueError("--decay-network needs --decay SIGMA > 0 (the decay rate that must hold "
+                         "on those networks as well)")
+    res = design(*_net(args), **_kwargs(args), decay=_decay(args),
+                 decay_networks=[tuple(n) for n in args.decay_networks] or None)
     d = res.to_dict()
     rows = design_rows(d) + [("time", f"{d['seconds']:.3f} s")]
     _print(args, d, rows, "certified optimum of the mixed sensitivity")

@@ -263,19 +263,26 @@ def _optimum(coefficients: str):
     return values
 
 
+#: the decay rate [1/s] of the ``decay`` controller (``--decay`` overrides it): for the
+#: paper's example the largest 0.05 step at which one PID still places every root left of
+#: -sigma on the design network and on the real plant (0.65; 0.7 is out of reach; docs/tuning.md
+#: section 15), less a step so that it is not at the edge of what is reachable
+DECAY_SIGMA = 0.6
+
+
 def _decay(ctx: DesignContext):
-    plain, _ = _design_result(ctx)
-    sigma = ctx.options.get("decay")
-    rule = "min Psi with spectral abscissa <= -{sigma:.4g} 1/s (sigma given)"
-    if sigma is None:
-        top = float(plain["max_decay"])
-        own = -float(plain["spectral_abscissa"])
-        sigma = 0.5 * (own + top)
-        rule = (f"min Psi with spectral abscissa <= -{{sigma:.4g}} 1/s, halfway between the plain "
-                f"optimum's decay rate {own:.4g} and the best any PID reaches {top:.4g} 1/s")
-    result, tuner = _design_result(ctx, decay=float(sigma))
-    values, info = _from_design(result, tuner, ctx, rule.format(sigma=float(sigma)))
-    return values, {**info, "sigma": float(sigma)}
+    from aqm_tuner.design import design
+    from aqm_tuner.params import design_kwargs
+
+    sigma = float(ctx.options.get("decay", DECAY_SIGMA))
+    real = real_network(ctx.plant)
+    tuner = {**ctx.tuner, "decay": sigma}
+    result = design(**design_kwargs(tuner), decay_networks=[real]).to_dict()
+    rule = (f"min Psi with every root left of Re s = -{sigma:.4g} 1/s on the network it is designed "
+            f"for and, with the same gains, on the real plant (N, C, Tp) = "
+            f"({real[0]:g}, {real[1]:g}, {real[2]:g})")
+    values, info = _from_design(result, tuner, ctx, rule)
+    return values, {**info, "sigma": sigma}
 
 
 def _robust(ctx: DesignContext):
@@ -345,7 +352,7 @@ ENTRIES: dict[str, Entry] = {e.name: e for e in [
           cases=("robustness",)),
     Entry("optimum", "certified optimum (derived)", _optimum("derived")),
     Entry("optimum_paper", "certified optimum (paper coefficients)", _optimum("paper")),
-    Entry("decay", "decay-constrained optimum", _decay),
+    Entry("decay", "decay-constrained optimum (design and real network)", _decay, cases=("example",)),
     Entry("robust", "robust design (box)", _robust),
     Entry("pi_hollot", "Hollot's PI (crossover at the TCP pole)", _hollot(False)),
     Entry("pi_hollot_pm", "Hollot's PI (published phase margin)", _hollot(True)),
@@ -647,8 +654,8 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     p.add_argument("--transient", type=float, default=20.0, metavar="S",
                    help="metrics 'after the transient' from this time on (default 20 s; at most half the run)")
     p.add_argument("--decay", type=float, metavar="SIGMA",
-                   help="decay rate [1/s] of the decay-constrained design (default: halfway between "
-                        "the plain optimum's and the largest any PID reaches)")
+                   help="decay rate [1/s] of the decay-constrained design, which must hold on the "
+                        "design network and on the real plant (default 0.6)")
     p.add_argument("--out", default="results/compare", metavar="DIR",
                    help="output directory: the cell cache (resume), figures (default results/compare)")
     p.add_argument("--fresh", action="store_true", help="recompute every cell (ignore the cache)")

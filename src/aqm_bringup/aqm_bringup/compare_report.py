@@ -577,9 +577,11 @@ def _baselines_section(res: CompareResult) -> list[str]:
         "**The tuner's designs**: `optimum`, `optimum_paper` are `aqm design` for the case's tuner "
         "section (derived / the paper's coefficients); `robust` minimises the worst-case Psi over "
         "the vertices of a box of networks (the example: from the nominal to the real values; the "
-        "scenario: mean − 2 std to mean + pulse + 2 std of each quantity); `decay` (when the tuner "
-        "has it) minimises Psi with the spectral abscissa at most −σ, σ halfway between the plain "
-        "optimum's decay rate and the largest any PID reaches unless `--decay` gives it. Every PID "
+        "scenario: mean − 2 std to mean + pulse + 2 std of each quantity); `decay` (the example "
+        "only) minimises Psi with every root left of Re s = −σ on the network the tuner designs for "
+        "and, with the same gains, on the real plant (`aqm design --decay σ --decay-network N,C,Tp`), "
+        "σ = 0.6 1/s unless `--decay` gives it (0.65 is the largest 0.05 step both reach; "
+        "docs/tuning.md, section 15). Every PID "
         "gets p_ff = p0, q_ref = q0 and the tuner's derivative filter, as the tuner pushes them.")
     return out + [""]
 

@@ -55,6 +55,9 @@ REFUSED = [
     (["design", "--coefficients", "foo"], "invalid choice: 'foo'"),
     (["evaluate", "--r0", "1", "--r1", "2"], "--r2"),
     (["region", "--N", "40:60"], "N = '40:60' is not a number"),
+    (["design", "--decay", "0.5", "--decay-network", "40,250"], "must be three numbers N,C,Tp"),
+    (["design", "--decay", "0.5", "--decay-network", "0,250,0.3"], "N = 0.0 is out of range"),
+    (["design", "--decay-network", "40,250,0.3"], "--decay-network needs --decay SIGMA > 0"),
 ]
 # issue 9, defect 4: each of these was a traceback
 WERE_TRACEBACKS = [
@@ -181,3 +184,20 @@ def test_decay_design_region_and_evaluate(tmp_path):
             "--json")
     e = json.loads(p.stdout)
     assert e["decay_met"] is True and e["spectral_abscissa"] < -0.3
+
+
+def test_decay_on_a_further_network_is_certified_there():
+    """--decay-network: the same gains place every root left of -sigma on the real plant too."""
+    p = aqm("design", "--decay", "0.6", "--decay-network", "40,250,0.3", "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    assert d["decay_met"] and d["spectral_abscissa"] <= -0.6
+    (net,) = d["decay_networks"]
+    assert (net["N"], net["C"], net["Tp"]) == (40.0, 250.0, 0.3)
+    assert net["decay_roots"] == 0 and net["unstable_roots"] == 0
+    assert -0.61 < net["spectral_abscissa"] <= -0.6       # the constraint is active there
+    # and independently of the design's own bookkeeping: the real plant's loop at these gains
+    from aqm_tuner.linear_model import operating_point
+    g, op = d["gains"], operating_point(40, 250, 0.3, 100)
+    ev = evaluate(op.K * g["Ki"], op.K * g["Kp"], op.K * g["Kd"] + op.R0, 40, 250, 0.3, 100)
+    assert ev.stable and ev.spectral_abscissa == pytest.approx(net["spectral_abscissa"], abs=1e-6)

@@ -139,23 +139,21 @@ def test_claims_follow_the_numbers():
     assert np.isnan(_m(res, "example", "optimum", "fluid", "ise"))
 
 
-def test_the_decay_entry_asks_the_design_for_a_decay_rate():
-    """The decay entry: halfway between the plain optimum's decay rate and max_decay, or as given;
-    the design it returns is certified to decay at least that fast."""
-    from aqm_tuner.design import design
-    from aqm_tuner.params import design_kwargs
-
+def test_the_decay_entry_asks_for_the_decay_rate_on_the_design_and_the_real_network():
+    """The decay entry: sigma = DECAY_SIGMA (or as given) on the network the tuner designs for and,
+    with the same gains, on the case's real plant; both certified (issue 12: the overshoot on the
+    real plant is then below the plain optimum's, measured in docs/results.md)."""
     cfg = load_stack_config(find_config("paper_example.yaml"))
     spec = {"entry": "decay", "tuner": cfg.tuner, "controller": cfg.controller, "plant": cfg.plant}
-    plain = design(**design_kwargs(cfg.tuner)).to_dict()
     out = compare.design_cell(spec)
-    sigma = 0.5 * (-plain["spectral_abscissa"] + plain["max_decay"])
-    assert out["info"]["sigma"] == pytest.approx(sigma, rel=1e-12)
-    assert out["values"]["law"] == "pid" and "halfway" in out["info"]["rule"]
-    assert out["info"]["design_abscissa"] <= -sigma * (1 - 1e-9)
+    assert out["info"]["sigma"] == compare.DECAY_SIGMA == 0.6 and out["values"]["law"] == "pid"
+    assert "real plant (N, C, Tp) = (40, 250, 0.3)" in out["info"]["rule"]
+    assert out["info"]["design_abscissa"] <= -0.6
+    # the real plant's loop at the entry's gains, computed apart from the design (linear_analysis)
+    assert out["info"]["stable_real"] and out["info"]["abscissa_real"] <= -0.6 + 1e-6
     out = compare.design_cell({**spec, "options": {"decay": 0.5}})
-    assert out["info"]["sigma"] == 0.5 and "sigma given" in out["info"]["rule"]
-    assert "0.5 1/s" in out["info"]["rule"] and out["info"]["design_abscissa"] <= -0.5
+    assert out["info"]["sigma"] == 0.5 and "-0.5 1/s" in out["info"]["rule"]
+    assert out["info"]["design_abscissa"] <= -0.5 and out["info"]["abscissa_real"] <= -0.5 + 1e-6
 
 
 def test_the_old_controller_names_are_aliases_with_a_warning(capsys):

@@ -48,6 +48,11 @@ def _decay_rows(d: Mapping[str, Any]) -> list[tuple[str, str]]:
         rows.append(("decay", f"every root left of Re s = -{fmt(sigma, '.6g')} 1/s: "
                               + ("MET" if met in (True, 1.0) else "NOT MET")
                               + f" ({int(d.get('decay_roots', -1))} roots right of it)"))
+    for net in d.get("decay_networks") or []:
+        ok = net["decay_roots"] == 0
+        rows.append((f"on N={fmt(net['N'], 'g')} C={fmt(net['C'], 'g')} Tp={fmt(net['Tp'], 'g')}",
+                     f"spectral abscissa {fmt(net['spectral_abscissa'], '.6g')} 1/s: decay "
+                     + ("MET" if ok else "NOT MET") + f" ({net['decay_roots']} roots right of it)"))
     md = d.get("max_decay")
     if isinstance(md, (int, float)):
         r = d.get("max_decay_r") or {}
