@@ -239,18 +239,40 @@ def test_stale_input_fail_safe_and_recovery(ros_env, tmp_path, mode):
         assert last["failsafe_entries"] == 1.0
 
 
-def test_zero_stamp_is_stamped_with_the_node_clock(ros_env, tmp_path):
-    with controller(ros_env, tmp_path, {}) as (probe, loop, node):
-        before = time.time_ns()
-        loop.exchange([(0, 120.0), (0, 121.0)], node)
-        after = time.time_ns()
-        (s1, p1), (s2, _) = loop.marks
-        assert before <= s1 < s2 <= after
-        assert p1 == make_law({}).update(ns_to_sec(s1), 120.0)
+def test_sample_zero_is_answered_with_its_own_stamp(ros_env, tmp_path):
+    """A plant's run starts at t = 0: sample 0 (zero stamp) is answered stamped 0, as t = 0.
+
+    Until this fix the controller took every zero stamp for a hand-published
+    sample and answered with its clock, so the plant could not pair the answer
+    to sample 0, and sample 1 (stamp 10 ms, before the clock) was a reset.
+    """
+    samples = queue_samples(5, t0_ns=0)
+    with controller(ros_env, tmp_path, ACTIVE) as (probe, loop, node):
+        loop.exchange(samples, node)
+        expected, law = pure(ACTIVE, samples)
+        assert loop.marks == [(t, p) for (t, _), p in zip(samples, expected)]
+        assert law.resets == 0
+        assert probe.wait_for(STATE, len(samples), ANSWER)
+        assert loop.states()[-1]["resets"] == 0.0
+
+
+def test_hand_published_zero_stamps_take_the_time_since_the_first(ros_env, tmp_path):
+    """Zero stamps after a zero stamp (``ros2 topic pub``): the law's time is the node
+    clock's since the first; every answer carries the sample's stamp (0)."""
+    with controller(ros_env, tmp_path, ACTIVE) as (probe, loop, node):
+        loop.exchange([(0, 120.0)], node, pause=0.2)
+        loop.exchange([(0, 121.0)], node)
+        assert [s for s, _ in loop.marks] == [0, 0]
+        assert probe.wait_for(STATE, 2, ANSWER)
+        first, second = loop.states()[:2]
+        assert first["t"] == 0.0 and 0.2 <= second["t"] < START
+        expected, law = pure(ACTIVE, [(0, 120.0), (round(second["t"] * 1e9), 121.0)])
+        assert [p for _, p in loop.marks] == expected
+        assert second["resets"] == 0.0
 
 
 def test_sim_time_stamps_and_stale_detection(ros_env, tmp_path):
-    """use_sim_time: zero stamps take /clock; the fail-safe runs on sim time, not wall time."""
+    """use_sim_time: repeated zero stamps take /clock; the fail-safe runs on sim time, not wall time."""
     params = {"use_sim_time": True, "stale_timeout": 0.5, "failsafe": "value",
               "failsafe_p": 0.25}
     with controller(ros_env, tmp_path, params) as (probe, loop, node):
@@ -260,15 +282,20 @@ def test_sim_time_stamps_and_stale_detection(ros_env, tmp_path):
             clock.publish(Clock(clock=time_msg(100 * T0_NS)))
             time.sleep(0.05)
         loop.exchange([(0, 150.0)], node)
-        assert loop.marks[0][0] == 100 * T0_NS
+        assert loop.marks[0][0] == 0
+        clock.publish(Clock(clock=time_msg(100 * T0_NS + 100_000_000)))
+        time.sleep(0.2)
+        loop.exchange([(0, 151.0)], node)
+        assert probe.wait_for(STATE, 2, ANSWER)
+        assert loop.states()[1]["t"] == 0.1     # /clock's time since the first zero stamp
         time.sleep(1.5)                  # wall time passes, sim time does not
-        assert len(loop.marks) == 1
-        for k in range(1, 11):           # sim time passes: 1 s > stale_timeout
+        assert len(loop.marks) == 2
+        for k in range(2, 12):           # sim time passes: 1 s > stale_timeout
             clock.publish(Clock(clock=time_msg(100 * T0_NS + k * 100_000_000)))
             time.sleep(0.05)
-        assert loop.wait_marks(2), node.output()
-        stamp, p = loop.marks[1]
-        assert p == 0.25 and 100 * T0_NS + 500_000_000 < stamp <= 101 * T0_NS
+        assert loop.wait_marks(3), node.output()
+        stamp, p = loop.marks[2]
+        assert p == 0.25 and 100 * T0_NS + 600_000_000 < stamp <= 101 * T0_NS + 200_000_000
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -5,12 +5,16 @@ A thin adapter around :func:`aqm_pid_controller.registry.make_law` and
 docs/interfaces.md, details: docs/controller.md):
 
 - subscribes ``queue_length`` (geometry_msgs/PointStamped, ``point.x`` = q
-  [packets], ``header.stamp`` = sample time; a zero stamp is replaced by the
-  node clock) and answers every sample, valid or not, with one
-  ``mark_probability`` (PointStamped, ``point.x`` = p, ``point.y`` = the law's
-  marking code, ``header.stamp`` = the sample's stamp), computed as
-  ``law.update(ns_to_sec(stamp_ns), q)``, exactly as ``aqm simulate`` does;
-  the answer is published before any bookkeeping;
+  [packets], ``header.stamp`` = sample time) and answers every sample, valid
+  or not, with one ``mark_probability`` (PointStamped, ``point.x`` = p,
+  ``point.y`` = the law's marking code, ``header.stamp`` = the sample's stamp,
+  a zero stamp included), computed as ``law.update(ns_to_sec(stamp_ns), q)``,
+  exactly as ``aqm simulate`` does; the answer is published before any
+  bookkeeping;
+- a zero stamp is t = 0, the first sample of a run (a plant's sample 0); a
+  zero stamp after a zero stamp (hand-published samples, e.g. ``ros2 topic
+  pub``) is the node clock's time since the first of them (:meth:`ControllerNode._zero_stamp_time`),
+  so that such samples are integrated over the time that really passed;
 - publishes the state on ``~/state`` (diagnostic_msgs/DiagnosticArray) after
   every ``state_decimation``-th answer;
 - until the first valid sample is answered, subscribes the plant's telemetry
@@ -62,6 +66,8 @@ class ControllerNode(Node):
         self._state_pub = DiagnosticPublisher(self, CONTROLLER_STATE_TOPIC, CONTROLLER_NODE)
         self._mark = PointStamped()
         self._clock = self.get_clock()
+        #: node clock [ns] at the zero-stamped sample that began a run (None: none pending)
+        self._zero_base_ns: int | None = None
         self._telemetry_sub = None
         topic = self.params["plant_telemetry_topic"]
         if topic:
@@ -83,13 +89,14 @@ class ControllerNode(Node):
         received = time.perf_counter()
         stamp = msg.header.stamp
         stamp_ns = time_ns(stamp)
-        if stamp_ns == 0:          # hand-published: stamp with the node clock
-            stamp_ns = self._clock.now().nanoseconds
-            stamp = time_msg(stamp_ns)
+        if stamp_ns == 0:
+            t = self._zero_stamp_time()
+        else:
+            t = ns_to_sec(stamp_ns)
+            self._zero_base_ns = None
         sup = self.sup
         failsafe = sup.failsafe
-        p = sup.answer(ns_to_sec(stamp_ns), msg.point.x,
-                       info.get("publication_sequence_number"))
+        p = sup.answer(t, msg.point.x, info.get("publication_sequence_number"))
         self._publish(stamp, p)
         # everything below comes after the answer is out
         sup.answered(ns_to_sec(self._clock.now().nanoseconds), received, time.perf_counter())
@@ -99,6 +106,20 @@ class ControllerNode(Node):
             self.get_logger().info("valid queue samples again: fail-safe ended")
         if self._telemetry_sub is not None and not sup.takeover_open:
             self._end_takeover()
+
+    def _zero_stamp_time(self) -> float:
+        """The law's time [s] of a zero-stamped sample.
+
+        The first zero stamp (after none or after a non-zero stamp) is t = 0:
+        a plant's sample 0, answered with its own stamp 0 so the plant pairs
+        it.  Each further zero stamp is the node clock's time since that
+        first one (hand-published samples).
+        """
+        now_ns = self._clock.now().nanoseconds
+        if self._zero_base_ns is None:
+            self._zero_base_ns = now_ns
+            return 0.0
+        return ns_to_sec(now_ns - self._zero_base_ns)
 
     def _publish(self, stamp, p: float) -> None:
         self._mark.header.stamp = stamp
