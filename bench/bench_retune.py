@@ -108,6 +108,7 @@ def set_request(**values):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=10, help="retunes per path")
+    ap.add_argument("--verbose", action="store_true", help="print every retune")
     args = ap.parse_args()
 
     from rcl_interfaces.srv import SetParameters
@@ -141,7 +142,12 @@ def main() -> int:
                 assert watch.wait(lambda: len(watch.events) > before and generation in watch.designs)
                 t_live, changed = watch.events[before]
                 assert {"kp", "ki", "kd"} <= set(changed), changed
-                rows.append((path, t_call, t_live - t0, watch.designs[generation]["seconds"]))
+                d = watch.designs[generation]
+                rows.append((path, t_call, t_live - t0, d["seconds"]))
+                if args.verbose:
+                    print(f"  {path:<18} N={d['operating_point']['N']:g} live {1e3 * (t_live - t0):6.0f} ms"
+                          f"  design {1e3 * d['seconds']:6.0f} ms  warm start "
+                          f"{d['search'].get('warm_start')}", flush=True)
 
             for i in range(args.repeats):
                 n_flows = FLOWS[i % len(FLOWS)]

@@ -26,10 +26,18 @@ DEFAULTS = {s.name: s.default for s in TUNER_PARAMS}
 SLOW = {"latency": 6.0}
 
 
-def expected(**changes):
-    """What the tuner should push for its defaults with ``changes``."""
-    values = {**DEFAULTS, **changes}
-    return controller_values(design(**design_kwargs(values)).to_dict(), values)
+class Designs:
+    """What the tuner designs and pushes, in order: each design warm-starts from the previous
+    accepted one (``design(previous=...)``), as the tuner does for both retune paths."""
+
+    def __init__(self):
+        self.previous = None
+
+    def expected(self, **changes):
+        """What the tuner should push next for its defaults with ``changes``."""
+        values = {**DEFAULTS, **changes}
+        self.previous = design(**design_kwargs(values), previous=self.previous).to_dict()
+        return controller_values(self.previous, values)
 
 
 class Results:
@@ -80,7 +88,8 @@ def test_push_retune_refuse_and_repush(ros_env, tmp_path):
             assert wait_until(lambda: results.designed(1), START)
             first = results.designed(1)[1]
             assert first["pushed"] == 0.0 and first["push_error"] == ""
-            want = expected()
+            designs = Designs()
+            want = designs.expected()
             d = design_from_result(first)
             assert d["gains"]["Kp"] == want["kp"] and d["operating_point"]["p0"] == want["p_ff"]
             assert d["stable"] is True and isinstance(d["r1_range"], list)
@@ -95,10 +104,18 @@ def test_push_retune_refuse_and_repush(ros_env, tmp_path):
             assert res[0].successful, res[0].reason
             n = probe.get_parameters("/aqm_tuner", ["N"])["N"]
             assert n == 40.0 and isinstance(n, float)               # it stays a double
-            want40 = expected(N=40.0)
+            want40 = designs.expected(N=40.0)
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want40, 10)
             gen = results.generation()
             assert gen == 2
+            # a network near the current one: one certified descent from the current optimum,
+            # the cold search's optimum to 9 digits
+            warm = design_from_result(results.designed(gen)[1])
+            cold = design(**design_kwargs({**DEFAULTS, "N": 40.0}))
+            assert warm["search"]["warm_start"] is True and warm["stable"] is True
+            assert cold.search.warm_start is False
+            assert warm["gains"]["Kp"] == pytest.approx(cold.gains.Kp, rel=1e-9)
+            assert warm["psi"] == pytest.approx(cold.psi, rel=1e-9)
             states = [v["state"] for _, v in results.all() if v["generation"] == gen]
             assert states[0] == "designing" and "designed" in states
             assert wait_until(lambda: results.latest()["pushed"] == 1.0, 10)
@@ -118,9 +135,13 @@ def test_push_retune_refuse_and_repush(ros_env, tmp_path):
             # the retune service: design for the current values, push, one-line summary
             resp = probe.call(Trigger, "/aqm_tuner/retune", Trigger.Request(), timeout=30)
             assert resp.success, resp.message
+            want40 = designs.expected(N=40.0)       # warm from the current optimum, certified again
             assert f"Kp={want40['kp']:.6g}" in resp.message and "Psi=" in resp.message
             assert wait_until(lambda: results.latest()["generation"] == gen + 1
                               and results.latest()["pushed"] == 1.0, 10)
+            retuned = design_from_result(results.designed(gen + 1)[1])
+            assert retuned["search"]["warm_start"] is True and retuned["stable"] is True
+            assert probe.get_parameters("/aqm_pid_controller", PUSHED) == want40
 
             # hand-tuned gains are overwritten while auto_push is on, kept when it is off
             assert probe.set_parameters("/aqm_tuner", {"auto_push": False})[0].successful
@@ -148,6 +169,8 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
     with Probe(ros_env) as probe:
         ctl = start_node("aqm_pid_controller", ros_env, tmp_path)
         tuner = start_node("aqm_tuner", ros_env, tmp_path)
+        designs = Designs()
+        designs.expected()
         try:
             results = Results(probe)
             assert wait_until(lambda: results.latest() and results.latest()["pushed"] == 1.0, START)
@@ -162,7 +185,7 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
             assert design_from_result(latest) is None
             during = reads_during_design(probe, results, gen)
             assert during and during[0] == {"N": 50.0, "latency": SLOW["latency"]}
-            want_slow = expected(**SLOW)
+            want_slow = designs.expected(**SLOW)
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want_slow, 10)
 
             # ~/retune: the Trigger waits for its design and push; reads are answered meanwhile
@@ -173,12 +196,13 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
             during = reads_during_design(probe, results, gen + 1)
             assert during
             assert wait_until(future.done, START) and future.result().success, future.result()
+            want_slow = designs.expected(**SLOW)
             assert f"Kp={want_slow['kp']:.6g}" in future.result().message
 
             # a newer change supersedes the running design: only the newest values are designed
             assert probe.set_parameters("/aqm_tuner", {"N": 45.0})[0].successful   # slow: latency 6
             assert probe.set_parameters("/aqm_tuner", {"latency": 0.0})[0].successful
-            want45 = expected(N=45.0)
+            want45 = designs.expected(N=45.0)
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want45, START)
             assert wait_until(lambda: results.designed(gen + 3), 10)
             assert results.designed(gen + 2) is None, "the superseded design was published"

@@ -17,6 +17,14 @@ restart) is :class:`aqm_tuner.push.PushBookkeeping`.
     (even with ``auto_push`` off), waits for the controller's confirmation and
     answers with a one-line summary.
 
+- Every design after the first warm-starts from the newest design made
+  (:func:`aqm_tuner.design.design` ``previous``): for a network near the
+  current one (N changes by a few flows) the search is one certified local
+  descent from the current optimum instead of the search over the whole
+  region; the r1 range and the certificate are computed again.  The design
+  itself falls back to the full search when the networks are not near or the
+  old gains do not stabilise the new network.  This holds for both retune
+  paths (``~/retune`` and a SetParameters call).
 - A newer request supersedes a running design (its result is discarded).  A
   design that fails anyway is logged and published; the controller keeps its gains.
 - Each design is pushed (Kp, Ki, Kd, the feed-forward p0, q_ref = q0 and the
@@ -71,6 +79,9 @@ class TunerNode(Node):
         self._missing_logged = False
         self._started = time.monotonic()
         self.book = PushBookkeeping()
+        #: the newest design accepted (``DesignResult.to_dict()``; superseded and failed
+        #: designs are not): the next design's warm start
+        self._previous: dict | None = None
 
         self._service_group = MutuallyExclusiveCallbackGroup()
         self._io_group = ReentrantCallbackGroup()
@@ -142,7 +153,7 @@ class TunerNode(Node):
             if job is None:
                 return
             try:
-                result = design(**design_kwargs(job.values)).to_dict()
+                result = design(**design_kwargs(job.values), previous=self._previous).to_dict()
                 target = controller_values(result, job.values)
             except Exception as exc:  # noqa: BLE001 - any failure is reported, none kills the worker
                 reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
@@ -160,6 +171,7 @@ class TunerNode(Node):
                 self.get_logger().info(f"design of generation {job.generation} ({job.why}) "
                                        "superseded: discarded")
                 continue
+            self._previous = result
             try:
                 self._try_push()
                 self._publish()
