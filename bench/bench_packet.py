@@ -21,6 +21,8 @@ import time
 
 from aqm_plant import packet_ns3
 
+from summary import record
+
 CASES = [
     # name, (N, C, Tp, q0), simulated seconds, target [sim s / wall s]
     ("N=40, C=250, Tp=0.3 (seed's real plant)", (40, 250.0, 0.3, 100.0), 60.0, 15.0),
@@ -63,6 +65,10 @@ def main() -> int:
     args = ap.parse_args()
     if not packet_ns3.available():
         print(f"skipped: {packet_ns3.SKIP_REASON}")
+        for name, _case, _s, target in CASES[:2]:
+            record(f"packet plant (ns-3), {name}", None, "sim s / wall s", target,
+                   higher_is_better=True, note="skipped: ns-3 is not importable (make ns3)",
+                   bench="packet")
         return 0
     start = time.perf_counter()
     packet_ns3.load()
@@ -71,6 +77,8 @@ def main() -> int:
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"one-off: import cppyy + 8 ns-3 modules {t.import_seconds:.2f} s, compile the plant helper "
           f"{t.jit_seconds:.2f} s (wall {time.perf_counter() - start:.2f} s)")
+    record("packet plant: import cppyy + ns-3 (one-off)", t.import_seconds, "s", None,
+           note=f"compile the plant helper {t.jit_seconds:.2f} s", bench="packet")
     print(f"| {'case':42s} | {'build s':>7s} | {'sim s / wall s':>14s} | {'sim s / CPU s':>13s} | "
           f"{'target':>12s} |")
     print(f"|{'-' * 44}|{'-' * 8}:|{'-' * 15}:|{'-' * 14}:|{'-' * 13}:|")
@@ -81,6 +89,9 @@ def main() -> int:
         rate, cpu_rate = max(r[1] for r in runs), max(r[2] for r in runs)
         first = False
         mark = "" if target is None else (f">= {target:g}" + (" ok" if rate >= target else " MISSED"))
+        record(f"packet plant (ns-3), {name}", rate, "sim s / wall s", target,
+               higher_is_better=True, note=f"{cpu_rate:.1f} sim s per CPU s; build {build:.2f} s",
+               bench="packet")
         print(f"| {name:42s} | {build:7.2f} | {rate:14.1f} | {cpu_rate:13.1f} | {mark:>12s} |")
     print("build s: building the network (the first row: the first build in the process, which "
           "also compiles the helper's templates; the others: the best rebuild)")

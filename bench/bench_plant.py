@@ -29,6 +29,8 @@ from pathlib import Path
 
 from aqm_plant.simulator import PlantSimulator
 
+from summary import record
+
 ROOT = Path(__file__).resolve().parents[1]
 #: the aqm_plant package before issue 11's optimisation of the fluid model
 PREVIOUS = "01e5ffd"
@@ -147,6 +149,10 @@ def main() -> None:
         mark = f">= {FLUID_TARGET:g} " + _verdict(wall, cpu, FLUID_TARGET)
         prev = f"{rates[1][0]:7.0f} wall {rates[1][1]:5.0f} CPU" if previous else f"{'-':>20s}"
         ratio = f"{cpu / rates[1][1]:8.2f}" if previous else f"{'-':>8s}"
+        record(f"fluid model, {name}", wall, "sim s / wall s", FLUID_TARGET, higher_is_better=True,
+               reference=f"previous implementation ({args.previous})" if previous else "",
+               reference_value=rates[1][0] if previous else None,
+               note=f"{cpu:.0f} sim s per CPU s", bench="plant")
         print(f"| {name:34s} | {wall:14.0f} | {cpu:13.0f} | {1e3 / cpu:12.2f} | {mark:>14s} | {prev} "
               f"| {ratio} |")
     print()
@@ -166,6 +172,9 @@ def main() -> None:
         mark = f">= {FLOWS_TARGET:g} " + _verdict(wall, cpu, FLOWS_TARGET) if N == 1000 else ""
         print(f"| {N:6d} | {wall:14.1f} | {cpu:13.1f} | {step_us:12.2f} | {1e3 * step_us / N:16.1f} "
               f"| {growth} | {mark:>14s} |")
+        if N == 1000:
+            record("per-flow model, N = 1000", wall, "sim s / wall s", FLOWS_TARGET,
+                   higher_is_better=True, note=f"{cpu:.1f} sim s per CPU s", bench="plant")
         last = (N, step_us)
         costs.append((N, step_us))
     # least-squares fit of the cost per step: a + b N
@@ -175,6 +184,11 @@ def main() -> None:
     b = sum((N - mN) * (c - mc) for N, c in costs) / sum((N - mN) ** 2 for N, _ in costs)
     print()
     print(f"fit of the cost per dt step: {mc - b * mN:.1f} us + {1e3 * b:.2f} ns x N")
+    (n0, c0), (n1, c1) = costs[0], costs[-1]
+    record(f"per-flow model cost growth N = {n0} .. {n1} (exponent, 1 = linear)",
+           math.log(c1 / c0) / math.log(n1 / n0), "", None,
+           note=f"cost per dt step {mc - b * mN:.1f} us + {1e3 * b:.2f} ns x N; "
+                + ", ".join(f"N={N}: {c:.0f} us" for N, c in costs), bench="plant")
     print()
     print("us / dt step from the CPU figure; speed-up: CPU figures, current / previous; growth "
           "exponent: log(cost ratio) / log(N ratio) between neighbouring rows (1 = linear); "

@@ -40,6 +40,7 @@ from rosutil import Probe, start_node, wait_until  # noqa: E402
 
 from aqm_common.interfaces import diagnostic_values  # noqa: E402
 from aqm_common.rosenv import ros_environment  # noqa: E402
+from summary import record  # noqa: E402
 
 TARGET_MEDIAN, TARGET_MAX = 0.3, 0.5
 FLOWS = (47.0, 50.0, 53.0, 50.0)
@@ -177,6 +178,12 @@ def main() -> int:
         around = [x[2] - x[3] for x in r]
         met = statistics.median(lives) <= TARGET_MEDIAN and max(lives) <= TARGET_MAX
         print(f"{name:<18} {ms(calls)}  {ms(lives)}  {ms(designs):>17}  {ms(around):>22}  {met}")
+        for what, value, target, ref in (("median", statistics.median(lives), TARGET_MEDIAN,
+                                          statistics.median(designs)),
+                                         ("max", max(lives), TARGET_MAX, max(designs))):
+            record(f"retune by {name}: new gains live, {what}", value, "s", target,
+                   reference="the design's own time (tuner's report)", reference_value=ref,
+                   note=f"{args.repeats} retunes, N in {FLOWS}, warm start", bench="retune")
     print(f"target: new gains live <= {1e3 * TARGET_MEDIAN:.0f} ms median, <= {1e3 * TARGET_MAX:.0f} ms max "
           "(the design itself is most of it: see the design columns)")
     return 0

@@ -46,6 +46,8 @@ from aqm_tuner.linear_model import loop_model
 from aqm_tuner.robust import networks_from_box, robust_design
 from aqm_tuner.stability import ideal_slice, r1_range_scan
 
+from summary import record
+
 NOMINAL = (50, 300, 0.2, 100)
 DIGITAL = {"sample_period": 0.01, "derivative_filter_tc": 0.02}
 BOX = ((45, 55), (270, 330), (0.18, 0.22), 100)
@@ -149,11 +151,16 @@ def main(argv=None) -> int:
             nominal, nominal_time, nominal_cpu = res, wall, cpu
         row(label, 0.1, wall, cpu, "r1 range by scan and bisection", rwall, rcpu,
             f"Psi {res.psi:.8f} (reference {rres.psi:.8f}), abscissa {res.spectral_abscissa:.4f}")
+        record(label + " (median wall)", wall, "s", 0.1, reference="r1 range by scan and bisection",
+               reference_value=rwall, note=f"CPU {cpu:.3f} s; Psi {res.psi:.8f}", bench="tuner")
     nets = networks_from_box(*BOX)
     wall, cpu, rob = timed(lambda: robust_design(nets), max(3, args.repeat // 3))
     one = timed(lambda: design(*NOMINAL), 3)
     row("robust design, 8 vertices N 45..55, C 270..330, Tp 0.18..0.22", 0.5, wall, cpu,
         "one nominal design", one[0], one[1], f"worst-case Psi {rob.worst_psi:.6f}")
+    record("robust design over the seed's box (8 vertices)", wall, "s", 0.5,
+           reference="one nominal design", reference_value=one[0],
+           note=f"CPU {cpu:.3f} s; worst-case Psi {rob.worst_psi:.6f}", bench="tuner")
     for label, kw in (("retune N 50 -> 52, warm start, continuous", {}),
                       ("retune N 50 -> 52, warm start, digital", DIGITAL)):
         current = design(*NOMINAL, **kw).to_dict()
@@ -163,12 +170,17 @@ def main(argv=None) -> int:
                                   max(3, args.repeat // 3))
         row(label, None, wall, cpu, "full search", fwall, fcpu,
             f"Psi {warm.psi:.10f} (full {full.psi:.10f}), warm start {warm.search.warm_start}")
+        record(label + " (in-process design)", wall, "s", None, reference="full search",
+               reference_value=fwall, note=f"Psi {warm.psi:.10f} (full {full.psi:.10f})",
+               bench="tuner")
     exe = Path(sys.executable).with_name("aqm")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "aqm_bringup.cli"]
     pwall = process_wall(cmd + ["design", "--json"], max(3, args.repeat // 2))
     nwall = process_wall([sys.executable, "-c", "import numpy"], max(3, args.repeat // 2))
     row("`aqm design --json` as a process", 0.5, pwall, float("nan"),
         "`python -c 'import numpy'`", nwall, float("nan"), "")
+    record("`aqm design --json` as a process", pwall, "s", 0.5,
+           reference="`python -c 'import numpy'`", reference_value=nwall, bench="tuner")
     md_wall, md_cpu, md = timed(lambda: design_module.max_decay(loop_model(*NOMINAL)), args.repeat)
     dwall, dcpu, dec = timed(lambda: design(*NOMINAL, decay=1.0), 3)
     row("max_decay (part of every design)", None, md_wall, md_cpu, "", 0.0, 0.0,
@@ -197,11 +209,19 @@ def main(argv=None) -> int:
     print()
     for tol, got in reached.items():
         if got is not None:
+            record(f"design vs brute-force grid, within {tol:.1%} of Psi (speed-up)",
+                   got[0] / nominal_time, "x", None, higher_is_better=True,
+                   reference="brute-force grid time [s]", reference_value=got[0],
+                   note=f"design {nominal_time:.3f} s", bench="tuner")
             print(f"- within {tol:.1%} of the design's Psi: brute force {got[0]:.2f} s wall "
                   f"({got[1]:.2f} s CPU), design {nominal_time:.3f} s ({nominal_cpu:.3f} s): "
                   f"**{got[0] / nominal_time:.0f}x ({got[1] / nominal_cpu:.0f}x CPU) faster at "
                   f"equal accuracy**")
         else:
+            record(f"design vs brute-force grid, within {tol:.1%} of Psi (speed-up)",
+                   last[0] / nominal_time, "x (lower bound)", None, higher_is_better=True,
+                   reference="finest grid time [s], level not reached", reference_value=last[0],
+                   note=f"design {nominal_time:.3f} s", bench="tuner")
             print(f"- within {tol:.1%}: not reached by the finest grid ({last[0]:.1f} s wall, "
                   f"{last[1]:.1f} s CPU): **> {last[0] / nominal_time:.0f}x "
                   f"(> {last[1] / nominal_cpu:.0f}x CPU) faster**")

@@ -40,7 +40,9 @@
 
 /**/aqm_tuner:
   ros__parameters:
-    use_sim_time: true
+    # the tuner's clock is the wall clock: it times nothing in simulated time, and
+    # following /clock (one message per loop step) cost it about 1 ms of CPU per step
+    use_sim_time: false
     N: 50.0
     C: 300.0
     Tp: 0.7

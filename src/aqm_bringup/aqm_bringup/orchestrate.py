@@ -6,11 +6,13 @@ sequence is what makes a lockstep run reproducible:
 
 1. an in-process rclpy node starts the MCAP recorder (the loop topics are
    subscribed before any node publishes, so nothing is missed);
-2. the controller and the tuner start; the run waits until the tuner's latched
-   result says its design has been pushed to the controller;
-3. the plant starts paused; once the recorder is connected to its topics it is
-   released (``paused`` = false); in lockstep it waits for the controller, then
-   runs sample by sample; when its ``duration`` is reached it exits with status 0;
+2. the controller, the tuner and the plant (paused) start at once, so that their
+   start-ups (imports, rclpy, discovery) overlap with the tuner's first design; the
+   run waits until the tuner's latched result says its design has been pushed to
+   the controller;
+3. once the recorder is connected to the plant's topics, the plant is released
+   (``paused`` = false); in lockstep it waits for the controller, then runs
+   sample by sample; when its ``duration`` is reached it exits with status 0;
 4. the other nodes are stopped with SIGINT (as Ctrl-C would), the recording is
    closed.
 
@@ -249,6 +251,8 @@ class StackRun:
             self._start_ros()
             self.start_process(CONTROLLER_NODE)
             self.start_process(TUNER_NODE)
+            # paused: it publishes nothing until released, so it can start with the others
+            self.start_process(PLANT_NODE, paused=True, pause_at=self._next_pause_at(self.events))
             self.log("waiting for the tuner's first design to reach the controller ...")
             deadline = time.monotonic() + self.startup_timeout
             while not self._tuner_pushed.wait(0.1):
@@ -256,8 +260,7 @@ class StackRun:
                 if time.monotonic() > deadline:
                     raise RunFailed(f"the tuner did not push a design within {self.startup_timeout:.0f} s; "
                                     f"end of its log:\n{_tail(self.procs[TUNER_NODE].log_path)}")
-            self.log("design pushed; starting the plant")
-            self.start_process(PLANT_NODE, paused=True, pause_at=self._next_pause_at(self.events))
+            self.log("design pushed; releasing the plant")
             self._release_plant()
             self._loop()
             return self._finish()

@@ -1,8 +1,11 @@
 """The ``aqm_plant`` node: ROS 2 wiring of :class:`PlantSimulator` and :class:`PlantProtocol`.
 
-Publishes, for every sample k (in this order): ``/clock`` = t_k, the telemetry
-``~/telemetry`` (DiagnosticArray) and ``queue_length`` (PointStamped, x = q,
-stamp t_k); subscribes ``mark_probability`` (PointStamped, x = p, y = the
+Publishes, for every sample k (in this order): the telemetry ``~/telemetry``
+(DiagnosticArray), ``queue_length`` (PointStamped, x = q, stamp t_k) and then
+``/clock`` = t_k (after the sample: the controller computes with the sample's
+stamp, so the clock is off the loop's critical path; the telemetry stays before
+the sample, where a controller starting while the loop runs takes over from
+its p); subscribes ``mark_probability`` (PointStamped, x = p, y = the
 marking code, stamp = the sample it answers).  When a sample is published, when the plant advances and
 which p it holds (lockstep, real-time pacing, the start-up wait for the
 controller, ``paused`` / ``pause_at``) is decided by the pure
@@ -105,12 +108,13 @@ class PlantNode(Node):
 
     def publish_sample(self, t_ns: int, sample: dict[str, float]) -> None:
         stamp = time_msg(t_ns)
-        self._clock_msg.clock = stamp
-        self._clock_pub.publish(self._clock_msg)
         self._telemetry.publish(t_ns, sample)
         self._q_msg.header.stamp = stamp
         self._q_msg.point.x = sample["q"]
         self._q_pub.publish(self._q_msg)
+        # after the sample: what the controller answers does not depend on its clock
+        self._clock_msg.clock = stamp
+        self._clock_pub.publish(self._clock_msg)
 
     def pause_by_itself(self) -> None:
         self.set_parameters_atomically([Parameter("paused", value=True),

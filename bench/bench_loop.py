@@ -1,0 +1,138 @@
+"""The ROS lockstep loop's speed next to a bare rclpy ping-pong, and ``aqm run``'s start-up.
+
+    scripts/isolated .venv/bin/python bench/bench_loop.py [--duration 20] [--rounds 2]
+        [--json FILE]
+
+Per round, interleaved so that a change of the machine's load hits both:
+
+- ``pingpong``: ``bench/pingpong.py`` in two processes for ``--pingpong-seconds``: round
+  trips per wall second (the middleware's ceiling for a two-process lockstep loop);
+- ``loop``: ``aqm run --duration D --no-plot --no-compare`` (the paper's example,
+  lockstep, the MCAP recorder running) as a process; from its recording, steps per
+  wall second = (queue samples - 1) / (receive time of the last - of the first), and
+  the start-up = receive time of the first queue sample - the moment the command was
+  started (the process, its imports, the controller and tuner start, the first design
+  pushed, the plant started, discovery, the plant released).
+
+Prints the median over the rounds of each figure, the loop's ratio to the ping-pong,
+and the targets of issue 11 (>= 1500 steps/s, >= 0.5 x ping-pong; start-up <= 2 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from summary import record  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+TARGET_STEPS, TARGET_RATIO, TARGET_STARTUP = 1500.0, 0.5, 2.0
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    """SIGINT, then SIGKILL after 5 s (the process is ours)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def pingpong(seconds: float, executor: str = "single") -> float:
+    """Round trips per second of a bare ping-pong between two processes."""
+    script = str(ROOT / "bench" / "pingpong.py")
+    pong = subprocess.Popen([sys.executable, script, "pong", "--executor", executor],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out = subprocess.run([sys.executable, script, "ping", "--seconds", str(seconds),
+                              "--executor", executor], capture_output=True, text=True,
+                             timeout=seconds + 60)
+    finally:
+        _kill(pong)
+    if out.returncode != 0:
+        raise RuntimeError(f"pingpong failed: {out.stderr.strip()}")
+    return json.loads(out.stdout.strip().splitlines()[-1])["rate"]
+
+
+def loop_run(duration: float, tmp: Path, extra: list[str] = ()) -> dict:
+    """One ``aqm run``: steps per wall second and the start-up, from its recording."""
+    from aqm_bringup.recorder import read_mcap
+
+    out = Path(tempfile.mkdtemp(prefix="run.", dir=tmp))
+    cmd = [str(BIN / "aqm"), "run", "--duration", str(duration), "--no-plot", "--no-compare",
+           "--share-network", "--out", str(out), *extra]
+    started = time.time_ns()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300 + 10 * duration)
+    if proc.returncode != 0:
+        raise RuntimeError(f"aqm run failed ({proc.returncode}): {proc.stdout[-2000:]}"
+                           f"{proc.stderr[-2000:]}")
+    times = [t for topic, t, _m in read_mcap(out / "run.mcap") if topic == "/queue_length"]
+    if len(times) < 2:
+        raise RuntimeError(f"the recording of {out} has {len(times)} queue samples")
+    return {"steps": len(times), "steps_per_s": (len(times) - 1) / ((times[-1] - times[0]) * 1e-9),
+            "startup_s": (times[0] - started) * 1e-9, "out": str(out)}
+
+
+def join(values, spec: str = ".0f") -> str:
+    return " ".join(format(v, spec) for v in values)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per loop run")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--pingpong-seconds", type=float, default=4.0)
+    ap.add_argument("--set", action="append", default=[], help="passed to aqm run --set")
+    ap.add_argument("--json", type=Path, help="write the figures to this file")
+    args = ap.parse_args(argv)
+    extra = [a for s in args.set for a in ("--set", s)]
+    tmp = Path(tempfile.mkdtemp(prefix="bench_loop."))
+    rates, loops = [], []
+    for _ in range(args.rounds):
+        rates.append(pingpong(args.pingpong_seconds))
+        loops.append(loop_run(args.duration, tmp, extra))
+    steps = statistics.median(r["steps_per_s"] for r in loops)
+    startup = statistics.median(r["startup_s"] for r in loops)
+    ping = statistics.median(rates)
+    ratio = steps / ping
+    print(f"ROS lockstep loop (aqm run, recorder on, {args.duration:g} simulated s = "
+          f"{loops[0]['steps']} steps, {args.rounds} rounds interleaved with the ping-pong)")
+    print(f"{'figure':<34} {'median':>9} {'rounds':>24}  target")
+    print(f"{'loop steps / wall s':<34} {steps:9.0f} "
+          f"{join(r['steps_per_s'] for r in loops):>24}  >= {TARGET_STEPS:.0f}"
+          f" {'met' if steps >= TARGET_STEPS else 'NOT met'}")
+    print(f"{'bare ping-pong round trips / s':<34} {ping:9.0f} "
+          f"{join(rates):>24}  (reference)")
+    print(f"{'loop / ping-pong':<34} {ratio:9.2f} {'':>24}  >= {TARGET_RATIO:g}"
+          f" {'met' if ratio >= TARGET_RATIO else 'NOT met'}")
+    print(f"{'aqm run: command to first sample':<34} {startup:8.2f}s "
+          f"{join((r['startup_s'] for r in loops), '.2f'):>24}  <= {TARGET_STARTUP:g} s"
+          f" {'met' if startup <= TARGET_STARTUP else 'NOT met'}")
+    record("ROS lockstep loop with the recorder (steps / wall s)", steps, "steps/s", TARGET_STEPS,
+           higher_is_better=True, reference="bare rclpy ping-pong, 2 processes (round trips/s)",
+           reference_value=ping, reference_unit="round trips/s", note=f"median of {args.rounds} rounds", bench="loop")
+    record("ROS loop / bare ping-pong", ratio, "ratio", TARGET_RATIO, higher_is_better=True,
+           bench="loop")
+    record("`aqm run`: command to first sample", startup, "s", TARGET_STARTUP, bench="loop",
+           note="process start, imports, three nodes, first design pushed, discovery")
+    if args.json:
+        args.json.write_text(json.dumps({"steps_per_s": steps, "pingpong_per_s": ping,
+                                         "ratio": ratio, "startup_s": startup,
+                                         "rounds": {"loop": loops, "pingpong": rates}}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
