@@ -69,7 +69,7 @@ class PlantIO(Protocol):
     """What the protocol asks of the node."""
 
     def publish_sample(self, t_ns: int, sample: dict[str, float]) -> None:
-        """Publish sample ``t_ns``: ``/clock``, telemetry (``sample``), ``queue_length``."""
+        """Publish sample ``t_ns``: telemetry (``sample``), ``queue_length``, then ``/clock``."""
 
     def controller_matched(self) -> bool:
         """A controller is connected (a reader of the samples and a writer of answers)."""
