@@ -66,23 +66,75 @@ def pingpong(seconds: float, executor: str = "single") -> float:
     return json.loads(out.stdout.strip().splitlines()[-1])["rate"]
 
 
-def loop_run(duration: float, tmp: Path, extra: list[str] = ()) -> dict:
-    """One ``aqm run``: steps per wall second and the start-up, from its recording."""
+NODES = ("aqm_plant", "aqm_pid_controller", "aqm_tuner")
+
+
+def _children(pid: int) -> dict[str, int]:
+    """The node processes ``aqm run`` (``pid``) started, by entry point name."""
+    found = {}
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid != pid:
+            continue
+        for name in NODES:
+            if any(c.endswith(b"/" + name.encode()) for c in cmd):
+                found[name] = int(d.name)
+    return found
+
+
+def _cpu_seconds(pid: int) -> float:
+    """utime + stime of ``pid`` [s] (its threads included)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loop_run(duration: float, tmp: Path, extra: list[str] = (), window: float = 5.0) -> dict:
+    """One ``aqm run``: steps per wall second and the start-up, from its recording; CPU
+    milliseconds per step of each process over a window of ``window`` wall s in mid-run."""
     from aqm_bringup.recorder import read_mcap
 
     out = Path(tempfile.mkdtemp(prefix="run.", dir=tmp))
     cmd = [str(BIN / "aqm"), "run", "--duration", str(duration), "--no-plot", "--no-compare",
            "--share-network", "--out", str(out), *extra]
     started = time.time_ns()
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300 + 10 * duration)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    cpu = {}
+    try:
+        deadline = time.monotonic() + 120
+        pids = {}
+        while len(pids) < len(NODES) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+            pids = _children(proc.pid)
+        pids["aqm run (recorder)"] = proc.pid
+        time.sleep(3.0)                 # past the start-up: the loop runs
+        try:
+            c0 = {k: _cpu_seconds(p) for k, p in pids.items()}
+            w0 = time.time_ns()
+            time.sleep(window)
+            c1 = {k: _cpu_seconds(p) for k, p in pids.items()}
+            w1 = time.time_ns()
+        except OSError:                 # the run ended first: no window
+            c0 = c1 = {}
+            w0 = w1 = 0
+        output, _ = proc.communicate(timeout=300 + 10 * duration)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
     if proc.returncode != 0:
-        raise RuntimeError(f"aqm run failed ({proc.returncode}): {proc.stdout[-2000:]}"
-                           f"{proc.stderr[-2000:]}")
+        raise RuntimeError(f"aqm run failed ({proc.returncode}): {output[-3000:].decode(errors='replace')}")
     times = [t for topic, t, _m in read_mcap(out / "run.mcap") if topic == "/queue_length"]
     if len(times) < 2:
         raise RuntimeError(f"the recording of {out} has {len(times)} queue samples")
+    in_window = sum(1 for t in times if w0 <= t <= w1)
+    if in_window:
+        cpu = {k: 1e3 * (c1[k] - c0[k]) / in_window for k in c0}
     return {"steps": len(times), "steps_per_s": (len(times) - 1) / ((times[-1] - times[0]) * 1e-9),
-            "startup_s": (times[0] - started) * 1e-9, "out": str(out)}
+            "startup_s": (times[0] - started) * 1e-9, "out": str(out), "cpu_ms_per_step": cpu}
 
 
 def join(values, spec: str = ".0f") -> str:
@@ -127,6 +179,15 @@ def main(argv: list[str] | None = None) -> int:
            bench="loop")
     record("`aqm run`: command to first sample", startup, "s", TARGET_STARTUP, bench="loop",
            note="process start, imports, three nodes, first design pushed, discovery")
+    cpu = [r["cpu_ms_per_step"] for r in loops if r["cpu_ms_per_step"]]
+    if cpu:
+        names = list(cpu[0])
+        per = {k: statistics.median(c[k] for c in cpu) for k in names}
+        print("CPU per loop step [ms] (median over the rounds, a 5 s window in mid-run): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in per.items())
+              + f"; total {sum(per.values()):.3f}")
+        record("ROS loop: CPU per step, all processes", sum(per.values()), "ms", None,
+               note=", ".join(f"{k} {v:.2f}" for k, v in per.items()), bench="loop")
     if args.json:
         args.json.write_text(json.dumps({"steps_per_s": steps, "pingpong_per_s": ping,
                                          "ratio": ratio, "startup_s": startup,

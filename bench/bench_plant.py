@@ -29,7 +29,7 @@ from pathlib import Path
 
 from aqm_plant.simulator import PlantSimulator
 
-from summary import record
+from summary import cpu_model, record
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the aqm_plant package before issue 11's optimisation of the fluid model
@@ -115,15 +115,7 @@ def _verdict(wall: float, cpu: float, target: float) -> str:
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"python {platform.python_version()}, {cpu}, {os.cpu_count()} cores, "
+    return (f"python {platform.python_version()}, {cpu_model()}, {os.cpu_count()} cores, "
             f"load average {os.getloadavg()[0]:.1f}")
 
 

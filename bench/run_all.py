@@ -26,19 +26,12 @@ HERE = Path(__file__).resolve().parent
 DOC = HERE.parent / "docs" / "performance.md"
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 sys.path.insert(0, str(HERE))
-from summary import ENV  # noqa: E402
+from summary import ENV, cpu_model  # noqa: E402
 
 
 def machine() -> str:
     """CPU model, cores, memory, load average, Python and the ROS middleware."""
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = cpu_model()
     mem = ""
     try:
         kb = int(Path("/proc/meminfo").read_text().split()[1])

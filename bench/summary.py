@@ -16,6 +16,20 @@ import os
 ENV = "AQM_BENCH_SUMMARY"
 
 
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (else the platform's processor name)."""
+    import platform
+    from pathlib import Path
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def record(figure: str, value: float, unit: str, target: float | None = None, *,
            higher_is_better: bool = False, reference: str = "",
            reference_value: float | None = None, reference_unit: str | None = None, note: str = "",

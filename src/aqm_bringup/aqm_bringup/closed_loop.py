@@ -176,7 +176,9 @@ def simulate(config: StackConfig, *, tune: bool = True,
             events.append(event)
             try:
                 candidate = {**tuner, **validate_all(TUNER_PARAMS, changes)}
-                new = design(**design_kwargs(candidate)).to_dict()
+                # warm-started from the newest design, as the tuner node does (bit for bit)
+                previous = designs[-1][1] if designs else None
+                new = design(**design_kwargs(candidate), previous=previous).to_dict()
             except (ValueError, ArithmeticError) as exc:    # ParameterError is a ValueError
                 event.outcome = f"refused: {exc}"
                 continue
