@@ -110,7 +110,12 @@ def loop_run(duration: float, tmp: Path, extra: list[str] = (), window: float = 
             time.sleep(0.1)
             pids = _children(proc.pid)
         pids["aqm run (recorder)"] = proc.pid
-        time.sleep(3.0)                 # past the start-up: the loop runs
+        # past the start-up: the plant has been released (its log says so), the loop runs
+        while proc.poll() is None and time.monotonic() < deadline and not any(
+                "resumed at t = 0" in log.read_text(errors="replace")
+                for log in (out / "logs").glob("aqm_plant*.log")):
+            time.sleep(0.1)
+        time.sleep(1.0)
         try:
             c0 = {k: _cpu_seconds(p) for k, p in pids.items()}
             w0 = time.time_ns()
@@ -143,7 +148,7 @@ def join(values, spec: str = ".0f") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds per loop run")
+    ap.add_argument("--duration", type=float, default=40.0, help="simulated seconds per loop run")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--pingpong-seconds", type=float, default=4.0)
     ap.add_argument("--set", action="append", default=[], help="passed to aqm run --set")
@@ -183,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     if cpu:
         names = list(cpu[0])
         per = {k: statistics.median(c[k] for c in cpu) for k in names}
-        print("CPU per loop step [ms] (median over the rounds, a 5 s window in mid-run): "
+        print("CPU per loop step [ms] (median over the rounds, a 5 s window from 1 s after the plant's release): "
               + ", ".join(f"{k} {v:.3f}" for k, v in per.items())
               + f"; total {sum(per.values()):.3f}")
         record("ROS loop: CPU per step, all processes", sum(per.values()), "ms", None,
