@@ -40,6 +40,7 @@ from rosutil import Probe, start_node, wait_until  # noqa: E402
 
 from aqm_common.interfaces import diagnostic_values  # noqa: E402
 from aqm_common.rosenv import ros_environment  # noqa: E402
+from summary import record  # noqa: E402
 
 TARGET_MEDIAN, TARGET_MAX = 0.3, 0.5
 FLOWS = (47.0, 50.0, 53.0, 50.0)
@@ -108,6 +109,7 @@ def set_request(**values):
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=10, help="retunes per path")
+    ap.add_argument("--verbose", action="store_true", help="print every retune")
     args = ap.parse_args()
 
     from rcl_interfaces.srv import SetParameters
@@ -141,7 +143,12 @@ def main() -> int:
                 assert watch.wait(lambda: len(watch.events) > before and generation in watch.designs)
                 t_live, changed = watch.events[before]
                 assert {"kp", "ki", "kd"} <= set(changed), changed
-                rows.append((path, t_call, t_live - t0, watch.designs[generation]["seconds"]))
+                d = watch.designs[generation]
+                rows.append((path, t_call, t_live - t0, d["seconds"]))
+                if args.verbose:
+                    print(f"  {path:<18} N={d['operating_point']['N']:g} live {1e3 * (t_live - t0):6.0f} ms"
+                          f"  design {1e3 * d['seconds']:6.0f} ms  warm start "
+                          f"{d['search'].get('warm_start')}", flush=True)
 
             for i in range(args.repeats):
                 n_flows = FLOWS[i % len(FLOWS)]
@@ -171,6 +178,12 @@ def main() -> int:
         around = [x[2] - x[3] for x in r]
         met = statistics.median(lives) <= TARGET_MEDIAN and max(lives) <= TARGET_MAX
         print(f"{name:<18} {ms(calls)}  {ms(lives)}  {ms(designs):>17}  {ms(around):>22}  {met}")
+        for what, value, target, ref in (("median", statistics.median(lives), TARGET_MEDIAN,
+                                          statistics.median(designs)),
+                                         ("max", max(lives), TARGET_MAX, max(designs))):
+            record(f"retune by {name}: new gains live, {what}", value, "s", target,
+                   reference="the design's own time (tuner's report)", reference_value=ref,
+                   note=f"{args.repeats} retunes, N in {FLOWS}, warm start", bench="retune")
     print(f"target: new gains live <= {1e3 * TARGET_MEDIAN:.0f} ms median, <= {1e3 * TARGET_MAX:.0f} ms max "
           "(the design itself is most of it: see the design columns)")
     return 0
