@@ -115,11 +115,12 @@ class DesignContext:
         return float(t["N"]), float(t["C"]), float(t["Tp"]), float(t["q0"])
 
     def loop_kwargs(self, **changes) -> dict:
-        """The tuner's design keyword arguments without the network (the loop, weights, coefficients)."""
+        """The tuner's design keyword arguments without the network and the decay rate (the
+        loop, weights, coefficients: what every design and evaluation of this case shares)."""
         from aqm_tuner.params import design_kwargs
 
         kw = design_kwargs({**self.tuner, **changes})
-        return {k: v for k, v in kw.items() if k not in ("N", "C", "Tp", "q0")}
+        return {k: v for k, v in kw.items() if k not in ("N", "C", "Tp", "q0", "decay")}
 
 
 @dataclass(frozen=True)
@@ -291,10 +292,10 @@ def _robust(ctx: DesignContext):
     box = network_box(ctx.plant, ctx.tuner)
     q0 = ctx.nominal[3]
     res = robust_design(networks_from_box(*[tuple(b) for b in box], q0), **ctx.loop_kwargs())
-    g = res.gains
+    g = res.gains.to_dict()
     text = ", ".join(f"{k} in [{lo:.4g}, {hi:.4g}]" for k, (lo, hi) in zip(("N", "C", "Tp"), box))
     return _pid(ctx, g["Kp"], g["Ki"], g["Kd"]), {
-        "gains": dict(g), "rule": f"min worst-case Psi over the vertices of {text}",
+        "gains": g, "rule": f"min worst-case Psi over the vertices of {text}",
         "design_psi": res.worst_psi, **linear_analysis(ctx, g["Kp"], g["Ki"], g["Kd"])}
 
 

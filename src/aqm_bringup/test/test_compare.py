@@ -162,3 +162,15 @@ def test_the_old_controller_names_are_aliases_with_a_warning(capsys):
     err = capsys.readouterr().err
     assert "--laws seed_optimum is now paper_optimum" in err and "deprecated" in err
     assert set(compare.RENAMED_ENTRIES.values()) <= set(compare.ENTRIES)
+
+
+def test_the_robust_entry_designs_over_the_case_box():
+    """The robust entry: one PID stable on every vertex of the case's box (its worst-case Psi
+    is the robust design's), built from the tuner's loop like every other design."""
+    cfg = load_stack_config(find_config("paper_example.yaml"))
+    spec = {"entry": "robust", "tuner": cfg.tuner, "controller": cfg.controller, "plant": cfg.plant,
+            "options": {}}
+    out = compare.design_cell(spec)
+    assert out["values"]["law"] == "pid" and out["info"]["rule"].startswith("min worst-case Psi")
+    assert math.isfinite(out["info"]["design_psi"]) and out["info"]["design_psi"] > 0
+    assert out["info"]["stable_nominal"] and out["info"]["stable_real"]
