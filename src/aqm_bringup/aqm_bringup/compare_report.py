@@ -515,6 +515,54 @@ def _discussion(res: CompareResult) -> list[str]:
         text += (" The extremes follow the pulses of N, Tp and C (the scenario figure): the p5–p95 range is "
                  "the steadier measure.")
         out += [text, ""]
+    if has("example", "decay", "optimum"):
+        info = res.designs["example"]["decay"]["info"]
+        plain_a = _info(res, "example", "optimum", "abscissa_real")
+        text = (f"**The decay-constrained design.** A decay rate on the design network alone does not "
+                "lower the overshoot on the real plant: the design's roots move left mainly by giving up "
+                "derivative gain, and on the real plant (a longer round trip) the dominant pair is then less "
+                "damped (docs/tuning.md, section 15, measured for sigma up to 1.5). The `decay` controller "
+                f"asks for sigma = {_g(info.get('sigma'))} 1/s on the design network *and* on the real plant "
+                f"with the same gains; its real-plant abscissa is {_g(info.get('abscissa_real'))} 1/s against "
+                f"the plain optimum's {_g(plain_a)} 1/s. Overshoot, decay versus plain optimum: "
+                + _list([f"{_g(m('example', 'decay', 'overshoot', p))} % vs "
+                         f"{_g(m('example', 'optimum', 'overshoot', p))} % ({p})" for p in res.plants])
+                + "; 2 % settling on the fluid plant: "
+                f"{_g(m('example', 'decay', 'settling_time', 'fluid'))} s vs "
+                f"{_g(m('example', 'optimum', 'settling_time', 'fluid'))} s. The price is Psi "
+                f"{_g(info.get('design_psi'))} against the optimum's "
+                f"{_g(_info(res, 'example', 'optimum', 'design_psi'))}; and the decay rate is certified on "
+                "the two networks named, not on those between them.")
+        out += [text, ""]
+    if "packet" in res.plants and "example" in res.cases:
+        ex = [e for e in ("optimum", "paper_optimum") if has("example", e)]
+        rises = [m("example", e, "rise_time", "packet") for e in res.designs["example"]]
+        rises = [r for r in rises if math.isfinite(r)]
+        taus = {c: _kendall(res, c, "fluid", "packet")[0] for c in res.cases if "fluid" in res.plants}
+        text = ("**The packet-level plant** (ns-3, TCP NewReno with ECN; docs/plant.md). Its flows start in "
+                "slow start, doubling their windows every round trip instead of adding a packet, so the "
+                + (f"queue reaches q0 sooner (rise times {_g(min(rises))}–{_g(max(rises))} s) and " if rises else "")
+                + "the start overshoots far more than on the models: "
+                + _list([f"{_g(m('example', e, 'overshoot', 'packet'))} % for {ENTRIES[e].label}" for e in ex])
+                + ". That transient is TCP's, not the controller's; after it "
+                + _list([f"{ENTRIES[e].label} holds the median queue at {_g(m('example', e, 'q_p50', 'packet'))} "
+                         f"packets (p5–p95 {_g(m('example', e, 'q_p5', 'packet'))}–"
+                         f"{_g(m('example', e, 'q_p95', 'packet'))})" for e in ex])
+                + ". Whether the ranking of the laws by ISE carries over to real TCP: Kendall's tau between "
+                "the fluid and the packet plant "
+                + _list([f"{fmt(t, '.3f')} ({c})" for c, t in taus.items()])
+                + " (the claims above).")
+        if "flows" in res.plants:
+            tf = {c: _kendall(res, c, "fluid", "flows")[0] for c in taus}
+            closer = [c for c in taus if tf[c] > taus[c]]
+            text += (" The per-flow model (no slow start, no packet-level bursts) ranks the laws "
+                     + ("closer to the fluid ranking in " + _list(closer) if closer else
+                        "no closer to the fluid ranking")
+                     + " (tau " + _list([f"{fmt(tf[c], '.3f')} ({c})" for c in tf]) + ").")
+        text += (" Part of the packet plant's ISE is the slow-start overshoot of the start, which no law "
+                 "controls; [docs/validation.md](validation.md) compares the three plant models in "
+                 "steady state.")
+        out += [text, ""]
     if "packet" not in res.plants:
         out += ["**The packet-level plant** was not run in this install (see *What was run*): whether the "
                 "ranking of the laws holds there is open until the command is rerun with it. Between the "
