@@ -542,9 +542,11 @@ def _discussion(res: CompareResult) -> list[str]:
         text = ("**The packet-level plant** (ns-3, TCP NewReno with ECN; docs/plant.md). Its flows start in "
                 "slow start, doubling their windows every round trip instead of adding a packet, so the "
                 + (f"queue reaches q0 sooner (rise times {_g(min(rises))}–{_g(max(rises))} s) and " if rises else "")
-                + "the start overshoots far more than on the models: "
+                + "start overshoots more than on the models, by how much still depending on the law: "
                 + _list([f"{_g(m('example', e, 'overshoot', 'packet'))} % for {ENTRIES[e].label}" for e in ex])
-                + ". That transient is TCP's, not the controller's; after it "
+                + (" (fluid plant: " + _list([f"{_g(m('example', e, 'overshoot', 'fluid'))} %" for e in ex])
+                   + ")" if "fluid" in res.plants else "")
+                + ". After the transient "
                 + _list([f"{ENTRIES[e].label} holds the median queue at {_g(m('example', e, 'q_p50', 'packet'))} "
                          f"packets (p5–p95 {_g(m('example', e, 'q_p5', 'packet'))}–"
                          f"{_g(m('example', e, 'q_p95', 'packet'))})" for e in ex])
