@@ -540,9 +540,9 @@ def _discussion(res: CompareResult) -> list[str]:
         rises = [r for r in rises if math.isfinite(r)]
         taus = {c: _kendall(res, c, "fluid", "packet")[0] for c in res.cases if "fluid" in res.plants}
         text = ("**The packet-level plant** (ns-3, TCP NewReno with ECN; docs/plant.md). Its flows start in "
-                "slow start, doubling their windows every round trip instead of adding a packet, so the "
-                + (f"queue reaches q0 sooner (rise times {_g(min(rises))}–{_g(max(rises))} s) and " if rises else "")
-                + "start overshoots more than on the models, by how much still depending on the law: "
+                "slow start, doubling their windows every round trip instead of adding a packet, so "
+                + (f"the queue reaches q0 sooner (rise times {_g(min(rises))}–{_g(max(rises))} s) and " if rises else "")
+                + "the start overshoots more than on the models, by how much still depending on the law: "
                 + _list([f"{_g(m('example', e, 'overshoot', 'packet'))} % for {ENTRIES[e].label}" for e in ex])
                 + (" (fluid plant: " + _list([f"{_g(m('example', e, 'overshoot', 'fluid'))} %" for e in ex])
                    + ")" if "fluid" in res.plants else "")
