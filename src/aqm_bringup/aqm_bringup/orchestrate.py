@@ -163,6 +163,7 @@ class StackRun:
             clock_topic(ns): ("rosgraph_msgs/msg/Clock", loop_qos()),
         }
         self._loop_topics = list(loop)
+        self._sample_topic, self._answer_topic = self._loop_topics[:2]
         # in a namespace the recording holds that loop's topics only (another loop on the
         # same domain is not this run's)
         self.recorder = McapRecorder(self.ros.context, self.mcap, namespace=ns,
@@ -342,7 +343,25 @@ class StackRun:
         if rc != 0:
             raise RunFailed(f"{PLANT_NODE} exited with status {rc}; end of its log:\n{_tail(plant.log_path)}")
 
+    def _await_last_answers(self, timeout: float = 10.0, quiet: float = 1.0) -> None:
+        """Before the controller is stopped: let the recorder take the answers still on their
+        way (under load they reach the plant before the recorder, and a stopped writer's
+        unacknowledged messages are lost). Until every recorded sample has an answer, or no
+        answer has come for ``quiet`` s (a real-time run may leave samples unanswered), at
+        most ``timeout`` s."""
+        counts = self.recorder.counts
+        deadline = time.monotonic() + timeout
+        seen, last_new = counts.get(self._answer_topic, 0), time.monotonic()
+        while counts.get(self._answer_topic, 0) < counts.get(self._sample_topic, 0):
+            now = time.monotonic()
+            if now > deadline or now - last_new > quiet:
+                break
+            time.sleep(0.02)
+            if counts.get(self._answer_topic, 0) != seen:
+                seen, last_new = counts.get(self._answer_topic, 0), time.monotonic()
+
     def _finish(self) -> RunOutcome:
+        self._await_last_answers()
         codes = self.stop()
         failed = {n: rc for n, rc in codes.items() if rc not in (0, None)}
         if failed:

@@ -39,6 +39,8 @@ from typing import Iterator
 
 import yaml
 
+from aqm_common.interfaces import LOOP_QOS_DEPTH
+
 _SEPARATOR = "=" * 80 + "\n"
 #: rosbag2's metadata version in Jazzy (rosbag2_storage/bag_metadata.hpp)
 METADATA_VERSION = 9
@@ -190,7 +192,7 @@ class McapRecorder:
         latched = bool(infos) and all(
             i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
         return QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=1000,
+            history=HistoryPolicy.KEEP_LAST, depth=LOOP_QOS_DEPTH,
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 

@@ -26,8 +26,10 @@ CONTROLLER_NODE = "aqm_pid_controller"
 TUNER_NODE = "aqm_tuner"
 
 #: depth of the reliable KEEP_LAST queues on the loop topics; large enough that a
-#: recorder that falls behind for a moment loses nothing
-LOOP_QOS_DEPTH = 1000
+#: recorder that falls behind for a moment loses nothing: a sample a slow reader missed is
+#: sent again from the writer's history after the next heartbeat (seconds later), by when a
+#: lockstep loop has published thousands more (1000 lost samples at the end of runs)
+LOOP_QOS_DEPTH = 10000
 
 
 def resolve_topic(name: str, node: str, namespace: str = "/") -> str:

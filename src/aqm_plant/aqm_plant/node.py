@@ -37,6 +37,11 @@ from .params import PLANT_PARAMS, RUNTIME_PARAMS
 from .protocol import PlantProtocol
 from .simulator import PlantSimulator
 
+#: the longest the plant waits at the end of a run for its reliable subscribers to have
+#: every sample [s] (a recorder on a loaded machine can be a thousand samples behind; the
+#: wait ends as soon as all are acknowledged)
+ACK_WAIT = 30.0
+
 
 class PlantNode(Node):
     """The plant node; see the module docstring."""
@@ -126,7 +131,7 @@ class PlantNode(Node):
         self.get_logger().info(summary)
         # let the last samples reach reliable subscribers before the process ends
         for pub in (self._q_pub, self._clock_pub, self._telemetry):
-            pub.wait_for_all_acked(Duration(seconds=2.0))
+            pub.wait_for_all_acked(Duration(seconds=ACK_WAIT))
         self.context.try_shutdown()
 
     def log(self, level: str, text: str) -> None:
