@@ -21,6 +21,7 @@ import time
 
 from aqm_plant import packet_ns3
 
+from bench_plant import time_loop
 from summary import record
 
 CASES = [
@@ -48,15 +49,7 @@ def measure(values: dict, sim_seconds: float) -> tuple[float, float, float]:
     t0 = time.perf_counter()
     sim = PlantSimulator(values)
     build = time.perf_counter() - t0
-    n = int(round(sim_seconds / 0.01))
-    p = values["p_init"]
-    wall, cpu = time.perf_counter(), time.process_time()
-    for _ in range(n):
-        sim.sample()
-        sim.set_mark_probability(p)
-        sim.advance()
-    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-    return build, sim_seconds / wall, sim_seconds / cpu
+    return (build, *time_loop(sim, sim_seconds, values["p_init"]))
 
 
 def main() -> int:

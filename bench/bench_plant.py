@@ -86,8 +86,12 @@ def measure(simulator, values: dict, sim_seconds: float) -> tuple[float, float]:
     figure (``time.process_time``) stays what an idle machine would show.
     """
     sim = simulator(dict(values, dt=0.001, sample_period=0.01))
+    return time_loop(sim, sim_seconds, values["p_init"])
+
+
+def time_loop(sim, sim_seconds: float, p: float) -> tuple[float, float]:
+    """Simulated s per wall s and per CPU s of ``sim``'s sampled loop (10 ms samples), p held."""
     n = int(round(sim_seconds / 0.01))
-    p = values["p_init"]
     wall, cpu = time.perf_counter(), time.process_time()
     for _ in range(n):
         sim.sample()

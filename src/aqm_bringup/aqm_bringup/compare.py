@@ -40,7 +40,7 @@ import numpy as np
 from aqm_bringup.closed_loop import PAPER_NOMINAL, PAPER_OPTIMUM, PAPER_REMARK_POINT
 from aqm_common.interfaces import CONTROLLER_NODE, PLANT_NODE, TUNER_NODE
 from aqm_common.jsonutil import dumps
-from aqm_common.params import ParameterError, did_you_mean
+from aqm_common.params import ParameterError, did_you_mean, validate
 from aqm_common.text import fmt
 
 __all__ = ["Case", "Entry", "CASES", "ENTRIES", "COLUMNS", "plant_models", "available_entries",
@@ -239,12 +239,12 @@ def _paper_point_known(ctx: DesignContext):
                                    **linear_analysis(ctx, kp, ki, kd)}
 
 
-def _design_result(ctx: DesignContext, **changes):
+def _design_result(ctx: DesignContext, decay_networks=None, **changes):
     from aqm_tuner.design import design
     from aqm_tuner.params import design_kwargs
 
     tuner = {**ctx.tuner, **changes}
-    return design(**design_kwargs(tuner)).to_dict(), tuner
+    return design(**design_kwargs(tuner), decay_networks=decay_networks).to_dict(), tuner
 
 
 def _from_design(result: dict, tuner: dict, ctx: DesignContext, rule: str):
@@ -272,13 +272,9 @@ DECAY_SIGMA = 0.6
 
 
 def _decay(ctx: DesignContext):
-    from aqm_tuner.design import design
-    from aqm_tuner.params import design_kwargs
-
     sigma = float(ctx.options.get("decay", DECAY_SIGMA))
     real = real_network(ctx.plant)
-    tuner = {**ctx.tuner, "decay": sigma}
-    result = design(**design_kwargs(tuner), decay_networks=[real]).to_dict()
+    result, tuner = _design_result(ctx, decay=sigma, decay_networks=[real])
     rule = (f"min Psi with every root left of Re s = -{sigma:.4g} 1/s on the network it is designed "
             f"for and, with the same gains, on the real plant (N, C, Tp) = "
             f"({real[0]:g}, {real[1]:g}, {real[2]:g})")
@@ -687,6 +683,10 @@ def _resolve(args):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ParameterError(f"--{name} = {v!r} is out of range: must be > 0")
+    if args.decay is not None:             # and within the tuner's range of decay rates
+        from aqm_tuner.params import TUNER_PARAMS
+
+        validate(next(s for s in TUNER_PARAMS if s.name == "decay"), args.decay)
     if args.workers is not None and args.workers < 1:
         raise ParameterError(f"--workers = {args.workers!r} is out of range: must be >= 1")
     unavailable = {"plants": {m: why for m, why in models.items() if why is not None},

@@ -56,6 +56,7 @@ def test_short_comparison_two_laws_one_plant(tmp_path, capsys):
     (["--duration", "-1"], "--duration = -1.0 is out of range"),
     (["--transient", "nan"], "--transient"),
     (["--workers", "0"], "--workers = 0"),
+    (["--decay", "1e308"], "decay = 1e+308 is out of range: must be in [0, 1000]"),
 ])
 def test_refused_input_exits_2(flags, message, capsys, tmp_path):
     assert main(["compare", "--out", str(tmp_path), *flags]) == 2

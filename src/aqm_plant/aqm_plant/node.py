@@ -130,8 +130,9 @@ class PlantNode(Node):
         self._timer.cancel()
         self.get_logger().info(summary)
         # let the last samples reach reliable subscribers before the process ends
+        deadline = time.monotonic() + ACK_WAIT
         for pub in (self._q_pub, self._clock_pub, self._telemetry):
-            pub.wait_for_all_acked(Duration(seconds=ACK_WAIT))
+            pub.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
         self.context.try_shutdown()
 
     def log(self, level: str, text: str) -> None:
