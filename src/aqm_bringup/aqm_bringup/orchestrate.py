@@ -46,6 +46,11 @@ from aqm_common.interfaces import (CONTROLLER_NODE, CONTROLLER_STATE_TOPIC, MARK
 
 from .processes import NodeProcess, start_node
 
+#: [s] after the recorder is matched with every loop publisher, before the plant is
+#: released: DDS endpoint discovery matches the two sides of a topic independently
+#: (the controller's first states were lost once in a fresh-clone test run without it)
+WRITER_MATCH_GRACE = 0.3
+
 
 class RunFailed(RuntimeError):
     """A node failed (the message names it and quotes the end of its log)."""
@@ -285,6 +290,10 @@ class StackRun:
                 raise RunFailed(f"the recorder did not connect to {', '.join(missing)} within "
                                 f"{self.startup_timeout:.0f} s")
             time.sleep(0.02)
+        # the recorder sees a publisher (reader-side match) before that publisher's writer
+        # has matched the recorder's reader; what it sends until then is not delivered to
+        # the recorder (volatile QoS), so the writers get a moment to catch up
+        time.sleep(WRITER_MATCH_GRACE)
         outcome = self.set_parameters(PLANT_NODE, {"paused": False})
         if outcome != "accepted":
             raise RunFailed(f"could not start the plant: {outcome}")
