@@ -35,6 +35,7 @@ def test_the_loader_reads_every_value_of_the_any_namespace_sections(path):
         node = key.removeprefix("/**/")
         for name, value in values.items():
             got = config.ros[node][name] if name in config.ros[node] else config.values[node][name]
+            got = list(got) if isinstance(got, tuple) else got     # float arrays are tuples
             assert got == (list(value) if isinstance(value, list) else value), (path.name, node, name)
 
 
