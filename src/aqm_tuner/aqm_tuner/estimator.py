@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 from aqm_common.params import ParamSpec, ParameterError, resolve, validate
 
@@ -240,9 +240,8 @@ STATE_CODES = {STARTING: 0.0, LIVE: 1.0, HELD: 2.0}
 _SEVERITY = {LIVE: 0, HELD: 1, STARTING: 2}
 
 
-@dataclass(frozen=True)
-class Estimate:
-    """One estimated quantity.
+class Estimate(NamedTuple):
+    """One estimated quantity (a named tuple: cheap to make at the telemetry rate).
 
     Attributes
     ----------
