@@ -27,6 +27,7 @@ router, and the mathematics, are in docs/tuning.md, section 17.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 from typing import Any, Mapping, NamedTuple
 
@@ -394,6 +395,9 @@ RHO_MAX = 0.98
 RTT_RESOLUTION = 1e-3
 #: resolution of a flow count [flows]
 FLOW_RESOLUTION = 0.5
+#: how far back the queue is kept [s]: an RTT sample is paired with the queue one round trip
+#: before it (an RTT longer than this is paired with the oldest queue kept)
+QUEUE_HISTORY = 60.0
 #: the largest value an observation may carry (a counter of 1e18 packets is 3800 years of a
 #: 100 Gb/s link): a value outside [0, MAX_VALUE], or not finite, counts as not published
 MAX_VALUE = 1e18
@@ -503,7 +507,11 @@ class NetworkEstimator:
         self._tp = _Window()       # (rtt_sum - rtt_samples q/C) / rtt_samples
         self._last: dict[str, float] = {}
         self._t = NAN
-        self._q = NAN
+        # the queue's recent history [(time, packets)], to pair each RTT sample with the queue
+        # its packet found one round trip before the sample
+        self._hist_t: list[float] = []
+        self._hist_q: list[float] = []
+        self._head = 0
         self.samples = 0
         self.restarts = 0
         self._result: NetworkEstimate | None = None
@@ -524,12 +532,15 @@ class NetworkEstimator:
             if not first:
                 self.restarts += 1
                 self._last.clear()
+                self._hist_t, self._hist_q, self._head = [], [], 0
             self._baseline(obs)
-            self._t, self._q = t, _valid(obs.q)
+            self._remember(t, NAN, obs)
+            self._t = t
             self.samples += 1
             self._result = self._make(t)
             return self._result
         dt = t - self._t
+        self._remember(t, dt, obs)
         self._t = t
         self.samples += 1
         exp = math.exp
@@ -552,13 +563,9 @@ class NetworkEstimator:
             self._signal.add(signals, arr, lam_p, t)
             if n_rtt > 0.0 and s_rtt == s_rtt:
                 self._rtt_busy.add(s_rtt, n_rtt, lam_p, t)
-        # RTT, the queue it saw, and Tp = R - q/C
-        q_now = _valid(obs.q)
-        q = _valid(obs.q_mean)
-        if q != q:
-            q = q_now if self._q != self._q else 0.5 * (q_now + self._q)
-        self._q = q_now
-        if n_rtt > 0.0 and s_rtt == s_rtt and q == q:
+        # RTT, the queue its packets found (one round trip before the samples), Tp = R - q/C
+        q = self._queue_at(t - 0.5 * dt - s_rtt / n_rtt) if n_rtt > 0.0 and s_rtt == s_rtt else NAN
+        if q == q:
             self._rtt.add(s_rtt, n_rtt, lam_r, t)
             self._queue.add(n_rtt * q, n_rtt, lam_r, t)
             C = self._cap.value()
@@ -568,6 +575,42 @@ class NetworkEstimator:
                 self._tp.add(s_rtt - n_rtt * q / C, n_rtt, lam_r, t)
         self._result = self._make(t)
         return self._result
+
+    def _remember(self, t: float, dt: float, obs: NetworkObservation) -> None:
+        """Keep the queue: the period's mean at its middle, else the sample at t."""
+        q = _valid(obs.q_mean)
+        at = t - 0.5 * dt
+        if q != q or at != at:
+            q, at = _valid(obs.q), t
+        if q != q:
+            return
+        ht, hq = self._hist_t, self._hist_q
+        if ht and at <= ht[-1]:
+            return
+        ht.append(at)
+        hq.append(q)
+        head = self._head
+        while head < len(ht) - 1 and ht[head] < t - QUEUE_HISTORY:
+            head += 1
+        if head > 4096 and head > len(ht) // 2:      # compact now and then
+            del ht[:head], hq[:head]
+            head = 0
+        self._head = head
+
+    def _queue_at(self, x: float) -> float:
+        """The queue at time x, linearly interpolated in the history (held at its ends)."""
+        ht, hq, head = self._hist_t, self._hist_q, self._head
+        n = len(ht)
+        if n == head or x != x:
+            return NAN
+        if x <= ht[head]:
+            return hq[head]
+        if x >= ht[-1]:
+            return hq[-1]
+        i = bisect_right(ht, x, head, n)
+        t0, t1 = ht[i - 1], ht[i]
+        q0 = hq[i - 1]
+        return q0 + (hq[i] - q0) * (x - t0) / (t1 - t0)
 
     def _deltas(self, obs: NetworkObservation) -> dict[str, float] | None:
         """Counter changes since the last sample (NaN where unknown); None if the time or a

@@ -6,11 +6,13 @@ from the estimator):
 - ``fluid_stream``: a saturated link of capacity C with a queue oscillating about q0
   (``q0 + A sin(2 pi t / P)``), N flows, marks drawn Poisson with the equilibrium
   probability ``p = 2 N^2 / (R0 C)^2`` of the fluid model (so the window route's truth
-  is N), RTT samples Poisson at the ack rate C with ``RTT = q/C + Tp`` plus independent
-  Gaussian jitter; N, C, Tp may step.
+  is N), RTT samples Poisson at the ack rate C; a sample taken at t is the RTT of a
+  packet that entered the queue at s = t - RTT: ``RTT = q(s)/C + Tp`` (solved for s),
+  plus independent Gaussian jitter; N, C, Tp may step.
 - ``md1_stream``: Poisson arrivals at rate lambda < C into a FIFO served in 1/C s per
   packet, simulated packet by packet: busy periods and idle gaps, departures, the
-  exact busy time; each packet's RTT is Tp plus its waiting and service time.
+  exact busy time; each packet's RTT is Tp plus its waiting and service time, sampled
+  when its ack arrives (Tp after its service).
 """
 
 from __future__ import annotations
@@ -46,7 +48,10 @@ def fluid_stream(C=250.0, N=40.0, Tp=0.3, q0=100.0, duration=30.0, A=20.0, perio
     rng = np.random.default_rng(seed)
     t = np.arange(int(round(duration / DT)) + 1) * DT
     Cs, Ns, Tps = _piecewise(C, t), _piecewise(N, t), _piecewise(Tp, t)
-    q = q0 + A * np.sin(2 * np.pi * t / period)
+    def queue(x):
+        return q0 + A * np.sin(2 * np.pi * x / period)
+
+    q = queue(t)
     dep = Cs * DT
     dep[0] = 0.0
     arr = dep + np.diff(q, prepend=q[0])
@@ -55,8 +60,11 @@ def fluid_stream(C=250.0, N=40.0, Tp=0.3, q0=100.0, duration=30.0, A=20.0, perio
     marks = rng.poisson(p * arr)
     n_rtt = rng.poisson(Cs * DT).astype(float)
     n_rtt[0] = 0.0
-    q_mid = 0.5 * (q + np.concatenate(([q[0]], q[:-1])))
-    rtt = n_rtt * (q_mid / Cs + Tps) + rng.normal(0.0, jitter, t.size) * np.sqrt(n_rtt)
+    t_mid = t - 0.5 * DT               # the samples of (t - DT, t]: packets acked about t_mid
+    s = t_mid - (queue(t_mid) / Cs + Tps)
+    for _ in range(8):                 # s = t_mid - RTT(s): a contraction (|dRTT/ds| = 0.1 here)
+        s = t_mid - (queue(s) / Cs + Tps)
+    rtt = n_rtt * (queue(s) / Cs + Tps) + rng.normal(0.0, jitter, t.size) * np.sqrt(n_rtt)
     busy = np.full_like(t, DT)
     busy[0] = 0.0
     cum = {k: np.cumsum(v) for k, v in dict(arrivals=arr, departures=dep, busy_time=busy,
@@ -82,6 +90,7 @@ def md1_stream(C=250.0, lam=150.0, Tp=0.2, duration=40.0, seed=0, idle=None):
         start[i] = max(a, free)
         free = start[i] + s
     rtt = Tp + (start - arrivals) + s
+    acked = start + s + Tp                      # when each packet's RTT sample is taken
     t = np.arange(int(round(duration / DT)) + 1) * DT
     obs = []
     for tk in t:
@@ -89,7 +98,7 @@ def md1_stream(C=250.0, lam=150.0, Tp=0.2, duration=40.0, seed=0, idle=None):
         n_dep = np.searchsorted(start, tk, side="right")
         busy = float(np.sum(np.clip(tk - start[:n_dep], 0.0, s)))
         q = float(n_arr - n_dep)                 # waiting, not in service
-        n_rtt = np.searchsorted(start + s, tk, side="right")   # acked once served (RTT counted then)
+        n_rtt = np.searchsorted(acked, tk, side="right")
         obs.append(NetworkObservation(t=float(tk), q=q, arrivals=float(n_arr), departures=float(n_dep),
                                       busy_time=busy, marks=0.0, drops=0.0,
                                       flows_seen=3.0 if n_arr else 0.0,
@@ -179,8 +188,12 @@ def test_an_idle_link_holds_the_last_estimate_and_says_so():
     for name in ("C", "N", "Tp"):
         held = getattr(gap, name)
         assert held.state == HELD and held.age > 4.0
-        last_live = getattr(at[20.02], name).value
-        assert held.value == last_live, name
+        # the value of the last sample that informed it (Tp: the last ack, Tp after the
+        # last service), kept bit for bit through the gap
+        last = max((e for e in est if e.t < 25.0 and getattr(e, name).age == 0.0), key=lambda e: e.t)
+        assert 20.0 <= last.t < 20.0 + 0.2 + 0.02, name
+        assert all(getattr(e, name).value == getattr(last, name).value
+                   for e in est if last.t <= e.t < 25.0), name
     # Tp from the RTT samples: Tp + mean wait + service, against q/C + Tp
     assert before.Tp.value == pytest.approx(0.2 + 1 / 250, abs=0.002)
     again = at[27.0]
