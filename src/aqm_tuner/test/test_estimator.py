@@ -305,3 +305,20 @@ def test_any_observation_stream_gives_finite_or_nan_estimates(rows):
             if math.isfinite(x.value) and math.isfinite(x.se):
                 assert x.low <= x.value <= x.high
         assert math.isnan(e.utilisation) or math.isfinite(e.utilisation)
+
+
+def test_the_contract_is_documented():
+    """docs/tuning.md section 17 states every observation key and every ~/network_estimate
+    key family."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[3] / "docs" / "tuning.md").read_text()
+    section = doc[doc.index("## 17. Online estimation"):]
+    table = section[section.index("### 17.2"):section.index("### 17.3")]
+    for key in OBSERVATION_KEYS:
+        assert f"`{key.name}`" in table, key.name
+    for suffix in ("_se", "_low", "_high", "_state", "_age"):
+        assert f"`<q>{suffix}`" in section
+    for key in ("q_mean", "utilisation", "samples", "restarts"):
+        assert f"`{key}`" in section
+    assert len(ESTIMATE_KEYS) == 1 + 7 * 6 + 4 and len(set(ESTIMATE_KEYS)) == len(ESTIMATE_KEYS)
