@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, ClassVar, Mapping
 
-from aqm_common.params import ParamSpec, resolve, validate
+from aqm_common.params import ParamSpec
 
-from .estimator import ESTIMATOR_PARAMS, Estimate, Network, NetworkEstimate
+from .estimator import ESTIMATOR_PARAMS, Estimate, Network, NetworkEstimate, _SpecSettings
 
 __all__ = ["RetunePolicy", "RetuneDecision", "RetuneSettings", "WrongNetworkGuard", "GuardFinding",
            "GuardSettings", "GainCertificate", "Certifier", "gain_certifier", "deviations",
@@ -166,19 +166,8 @@ ADAPT_PARAMS = ESTIMATOR_PARAMS + RETUNE_PARAMS + GUARD_PARAMS
 _SPECS = {s.name: s for s in ADAPT_PARAMS}
 
 
-def _validated(obj, prefix: str) -> None:
-    for name in obj.__dataclass_fields__:
-        object.__setattr__(obj, name, validate(_SPECS[prefix + name], getattr(obj, name)))
-
-
-def _from_values(cls, values: Mapping[str, Any], prefix: str):
-    specs = [s for s in ADAPT_PARAMS if s.name.startswith(prefix)]
-    v = resolve(specs, {k: x for k, x in values.items() if k.startswith(prefix)})
-    return cls(**{k[len(prefix):]: x for k, x in v.items()})
-
-
 @dataclass(frozen=True)
-class RetuneSettings:
+class RetuneSettings(_SpecSettings):
     """The retune policy's parameters (``retune.*``; validated, :class:`ParameterError`
     naming value and range)."""
 
@@ -191,30 +180,21 @@ class RetuneSettings:
     recheck: float = _SPECS["retune.recheck"].default
     period: float = _SPECS["retune.period"].default
 
-    def __post_init__(self) -> None:
-        _validated(self, "retune.")
-
-    @classmethod
-    def from_values(cls, values: Mapping[str, Any]) -> "RetuneSettings":
-        """From parameter values by their ROS names (others ignored, missing ones default)."""
-        return _from_values(cls, values, "retune.")
+    PREFIX: ClassVar[str] = "retune."
+    SPECS: ClassVar[tuple] = tuple(RETUNE_PARAMS)
 
     def band(self, quantity: str) -> float:
         return getattr(self, "band_" + quantity)
 
 
 @dataclass(frozen=True)
-class GuardSettings:
+class GuardSettings(_SpecSettings):
     """The guard's parameters (``guard.*``)."""
 
     tolerance: float = _SPECS["guard.tolerance"].default
 
-    def __post_init__(self) -> None:
-        _validated(self, "guard.")
-
-    @classmethod
-    def from_values(cls, values: Mapping[str, Any]) -> "GuardSettings":
-        return _from_values(cls, values, "guard.")
+    PREFIX: ClassVar[str] = "guard."
+    SPECS: ClassVar[tuple] = tuple(GUARD_PARAMS)
 
 
 def check_adapt_values(values: Mapping[str, Any], sample_period: float) -> str | None:

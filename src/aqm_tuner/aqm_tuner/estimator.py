@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from dataclasses import dataclass
-from typing import Any, Mapping, NamedTuple
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Mapping, NamedTuple
 
 from aqm_common.params import ParamSpec, ParameterError, resolve, validate
 
@@ -180,8 +180,30 @@ ESTIMATOR_PARAMS = [
 _SPECS = {s.name: s for s in ESTIMATOR_PARAMS}
 
 
+class _SpecSettings:
+    """Base of a frozen settings dataclass whose field ``f`` is the parameter ``PREFIX + f``
+    of ``SPECS``: every field validated (and coerced) by its spec on construction
+    (:class:`ParameterError` naming the parameter, value and range), and
+    :meth:`from_values` from parameter values by their ROS names."""
+
+    PREFIX: ClassVar[str] = ""
+    SPECS: ClassVar[tuple] = ()
+
+    def __post_init__(self) -> None:
+        specs = {s.name: s for s in self.SPECS}
+        for f in fields(self):
+            object.__setattr__(self, f.name, validate(specs[self.PREFIX + f.name], getattr(self, f.name)))
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any]):
+        """From parameter values by their ROS names (others ignored, missing ones default)."""
+        own = [s for s in cls.SPECS if s.name.startswith(cls.PREFIX)]
+        v = resolve(own, {k: x for k, x in values.items() if k.startswith(cls.PREFIX)})
+        return cls(**{k[len(cls.PREFIX):]: x for k, x in v.items()})
+
+
 @dataclass(frozen=True)
-class EstimatorSettings:
+class EstimatorSettings(_SpecSettings):
     """The estimator's parameters (validated: :class:`ParameterError` names value and range).
 
     Attributes
@@ -204,16 +226,8 @@ class EstimatorSettings:
     flows: str = _SPECS["estimate.flows"].default
     z: float = _SPECS["estimate.z"].default
 
-    def __post_init__(self) -> None:
-        for name in self.__dataclass_fields__:
-            object.__setattr__(self, name, validate(_SPECS["estimate." + name], getattr(self, name)))
-
-    @classmethod
-    def from_values(cls, values: Mapping[str, Any]) -> "EstimatorSettings":
-        """From parameter values by their ROS names (``estimate.capacity_tc`` ...; other
-        names are ignored, missing ones take their defaults)."""
-        v = resolve(ESTIMATOR_PARAMS, {k: x for k, x in values.items() if k in _SPECS})
-        return cls(**{k.split(".", 1)[1]: x for k, x in v.items()})
+    PREFIX: ClassVar[str] = "estimate."
+    SPECS: ClassVar[tuple] = tuple(ESTIMATOR_PARAMS)
 
     def check_sample_period(self, sample_period: float) -> str | None:
         """``None``, or why these settings do not fit a telemetry period [s].

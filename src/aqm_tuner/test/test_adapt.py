@@ -8,6 +8,7 @@ issue's case (a design for Tp = 0 on a 0.3 s network).
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -19,6 +20,11 @@ from aqm_tuner.adapt import (ADAPT_PARAMS, GUARD_PARAMS, RETUNE_PARAMS, GainCert
                              deviations, gain_certifier)
 from aqm_tuner.estimator import HELD, LIVE, Estimate, Network, NetworkEstimate
 from aqm_tuner.params import TUNER_PARAMS
+
+
+def _fields(cls):
+    return [f.name for f in fields(cls)]
+
 
 DESIGN = Network(40.0, 250.0, 0.3)
 Q0 = 100.0
@@ -231,8 +237,8 @@ def test_the_specs_fit_the_tuners_table_and_yaml():
     assert "estimate.delay_tc = 0.05 s is out of range: must be >= 2 sample periods" in \
         check_adapt_values({"estimate.delay_tc": 0.05}, 0.05)
     assert {s.name for s in RETUNE_PARAMS if s.name != "adapt"} == \
-        {"retune." + f for f in RetuneSettings.__dataclass_fields__}
-    assert {s.name for s in GUARD_PARAMS} == {"guard." + f for f in GuardSettings.__dataclass_fields__}
+        {"retune." + f for f in _fields(RetuneSettings)}
+    assert {s.name for s in GUARD_PARAMS} == {"guard." + f for f in _fields(GuardSettings)}
 
 
 @settings(max_examples=200, deadline=None, derandomize=True, database=None,

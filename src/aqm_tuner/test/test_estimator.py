@@ -18,6 +18,7 @@ from the estimator):
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -29,6 +30,10 @@ from aqm_tuner.estimator import (ESTIMATE_KEYS, ESTIMATOR_PARAMS, HELD, LIVE, OB
                                  EstimatorSettings, NetworkEstimator, NetworkObservation)
 
 DT = 0.01
+
+
+def _fields(cls):
+    return [f.name for f in fields(cls)]
 
 
 def _piecewise(value, t):
@@ -279,7 +284,7 @@ def test_time_constants_must_span_two_samples():
     why = s.check_sample_period(0.01)
     assert "estimate.capacity_tc = 0.015 s is out of range: must be >= 2 sample periods = 0.02 s" in why
     assert "hold_time" in EstimatorSettings(hold_time=0.05).check_sample_period(0.1)
-    assert {p.name for p in ESTIMATOR_PARAMS} == {"estimate." + f for f in EstimatorSettings.__dataclass_fields__}
+    assert {p.name for p in ESTIMATOR_PARAMS} == {"estimate." + f for f in _fields(EstimatorSettings)}
 
 
 _value = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
