@@ -392,8 +392,8 @@ class RetunePolicy:
         if cert is not None and not cert.evaluated:
             return decision(False, "not certifiable", f"the estimate {net} {cert.text()}", outside, cert)
         if cert is not None and not cert.stable:
-            return decision(True, RETUNE_UNCERTIFIED, f"the live gains (designed for {design}) are "
-                            f"{cert.text()}: the estimate {net}", outside, cert)
+            return decision(True, RETUNE_UNCERTIFIED, f"the live gains (designed for {design}) on "
+                            f"the estimated network {net}: {cert.text()}", outside, cert)
         if not outside:
             return decision(False, "inside", "the estimate is inside the band", outside, cert)
         what = ", ".join(f"{q} {dev[q]:.1%}" for q in outside)

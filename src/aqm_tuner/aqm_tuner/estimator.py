@@ -15,7 +15,9 @@ Every quantity is a ratio of exponentially discounted sums of per-sample increme
 fraction: marks and drops over arrivals; R: the RTT samples' sum over their count;
 ...), with the discount ``exp(-dt / tc)`` applied only by samples that carry
 information about that quantity: a sample without any (an idle link says nothing
-about C) leaves the sums, and so the estimate, exactly as they were.  The standard
+about C) leaves the sums, and so the estimate, exactly as they were.  An RTT sample is
+the round trip of a packet that entered the queue one round trip before the sample: each
+period's samples are paired with the queue of that time (a short history of q).  The standard
 error is the delta-method (linearised) standard error of a ratio estimator,
 ``sqrt(sum w_k^2 e_k^2) / sum w_k b_k`` with the residuals ``e_k = a_k - theta b_k``,
 inflated by ``(1 + rho) / (1 - rho)`` for the residuals' lag-1 autocorrelation rho
@@ -31,12 +33,13 @@ from bisect import bisect_right
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar, Mapping, NamedTuple
 
-from aqm_common.params import ParamSpec, ParameterError, resolve, validate
+from aqm_common.params import ParamSpec, resolve, validate
 
 __all__ = ["NetworkObservation", "NetworkEstimate", "Estimate", "Network", "NetworkEstimator",
            "EstimatorSettings", "ESTIMATOR_PARAMS", "OBSERVATION_KEYS", "ObservationKey",
            "ESTIMATE_KEYS", "STARTING", "LIVE", "HELD", "STATE_CODES", "BUSY_MIN",
-           "MIN_EFFECTIVE_SAMPLES", "RHO_MAX", "RTT_RESOLUTION", "FLOW_RESOLUTION"]
+           "MIN_EFFECTIVE_SAMPLES", "RHO_MAX", "RTT_RESOLUTION", "FLOW_RESOLUTION", "QUEUE_HISTORY",
+           "MAX_VALUE", "FLOWS_ROUTES"]
 
 NAN = math.nan
 
@@ -683,7 +686,7 @@ class NetworkEstimator:
         Tp = max(Tp_raw, 0.0) if Tp_raw == Tp_raw else NAN
         # the window equation: N = R C sqrt(p / 2), R and p over the same (busy) samples
         Rb, Rb_se, Rb_state, Rb_age = self._quantity(self._rtt_busy, t, RTT_RESOLUTION * _UNIFORM_SD)
-        if p > 0.0 and Rb == Rb and C == C:
+        if p > 0.0 and Rb > 0.0 and C > 0.0:
             Nw = Rb * C * math.sqrt(0.5 * p)
             Nw_se = Nw * math.sqrt((Rb_se / Rb) ** 2 + (C_se / C) ** 2 + (0.5 * p_se / p) ** 2)
         else:

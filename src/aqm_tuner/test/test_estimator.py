@@ -288,7 +288,18 @@ def test_time_constants_must_span_two_samples():
 
 
 _value = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
-                   st.sampled_from([0.0, -1.0, 1e300, -1e300, math.nan, math.inf]))
+                   st.sampled_from([0.0, -1.0, 1.0, 1e300, -1e300, math.nan, math.inf]))
+
+
+def test_degenerate_streams_give_no_division_by_zero():
+    """Zero RTTs, zero departures while busy, a queue with zero capacity: NaN or finite."""
+    est = NetworkEstimator()
+    for k in range(50):
+        e = est.update(NetworkObservation(t=0.01 * k, q=5.0, arrivals=3.0 * k, departures=0.0,
+                                          busy_time=0.01 * k, marks=1.0 * k, drops=0.0,
+                                          flows_seen=2.0, rtt_samples=2.0 * k, rtt_sum=0.0))
+    assert e.C.value == 0.0 and math.isnan(e.N_window.value) and e.Tp.state == STARTING
+    assert e.R.value == 0.0 and e.p.value == pytest.approx(1 / 3)
 
 
 @settings(max_examples=150, deadline=None, derandomize=True, database=None,
