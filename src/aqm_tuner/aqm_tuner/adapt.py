@@ -34,7 +34,7 @@ from .estimator import ESTIMATOR_PARAMS, Estimate, Network, NetworkEstimate, _Sp
 
 __all__ = ["RetunePolicy", "RetuneDecision", "RetuneSettings", "WrongNetworkGuard", "GuardFinding",
            "GuardSettings", "GainCertificate", "Certifier", "gain_certifier", "deviations",
-           "RETUNE_PARAMS", "GUARD_PARAMS", "ADAPT_PARAMS", "check_adapt_values", "QUANTITIES"]
+           "RETUNE_PARAMS", "GUARD_PARAMS", "ESTIMATE_NODE_PARAMS", "ADAPT_PARAMS", "check_adapt_values", "QUANTITIES"]
 
 QUANTITIES = ("N", "C", "Tp")
 
@@ -161,9 +161,17 @@ GUARD_PARAMS = [
               "quantity's deviation (as retune.band_*) exceeds this and the told value lies "
               "outside the estimate's interval", min=0.0, max=10.0),
 ]
+#: the tuner node's wiring of the estimate (phase 2)
+ESTIMATE_NODE_PARAMS = [
+    ParamSpec("plant_node", "aqm_plant", "plant node whose ~/telemetry feeds the network estimate "
+              "(relative names resolve in the tuner's namespace)", read_only=True),
+    ParamSpec("network_estimate_period", 0.1, "how often ~/network_estimate is published (0: "
+              "after every telemetry sample)", "s", min=0.0, max=60.0),
+]
 #: every parameter of self-tuning (the tuner registers these in phase 2)
-ADAPT_PARAMS = ESTIMATOR_PARAMS + RETUNE_PARAMS + GUARD_PARAMS
+ADAPT_PARAMS = ESTIMATOR_PARAMS + RETUNE_PARAMS + GUARD_PARAMS + ESTIMATE_NODE_PARAMS
 _SPECS = {s.name: s for s in ADAPT_PARAMS}
+_NODE_NAMES = {s.name for s in ESTIMATE_NODE_PARAMS}
 
 
 @dataclass(frozen=True)
@@ -205,11 +213,12 @@ def check_adapt_values(values: Mapping[str, Any], sample_period: float) -> str |
     (:meth:`~aqm_tuner.estimator.EstimatorSettings.check_sample_period`).  For the
     tuner's veto in phase 2.
     """
-    from aqm_common.params import ParameterError
+    from aqm_common.params import ParameterError, validate_all
 
     from .estimator import EstimatorSettings
 
     try:
+        validate_all(ESTIMATE_NODE_PARAMS, {k: v for k, v in values.items() if k in _NODE_NAMES})
         est = EstimatorSettings.from_values(values)
         RetuneSettings.from_values(values)
         GuardSettings.from_values(values)

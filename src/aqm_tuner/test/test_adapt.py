@@ -234,6 +234,8 @@ def test_the_specs_fit_the_tuners_table_and_yaml():
     groups = {n.split(".", 1)[0] for n in names if "." in n} | {n.split(".", 1)[0] for n in tuner if "." in n}
     assert not groups & (set(names) | tuner)
     assert check_adapt_values(defaults(ADAPT_PARAMS), 0.01) is None
+    assert "network_estimate_period = -1.0 is out of range: must be in [0, 60]" in \
+        check_adapt_values({"network_estimate_period": -1.0}, 0.01)
     assert "estimate.delay_tc = 0.05 s is out of range: must be >= 2 sample periods" in \
         check_adapt_values({"estimate.delay_tc": 0.05}, 0.05)
     assert {s.name for s in RETUNE_PARAMS if s.name != "adapt"} == \
