@@ -46,7 +46,7 @@ def telemetry_rows(samples: int) -> list[dict]:
     sim = PlantSimulator({"N": 40.0, "C": 250.0, "Tp": 0.3})
     law = make_law({})
     period = sim.sample_period_ns * 1e-9
-    rows, c = [], dict(arrivals=0.0, departures=0.0, busy_time=0.0, marks=0.0, rtt_samples=0.0,
+    rows, c = [], dict(arrivals=0.0, served=0.0, busy_time=0.0, marks=0.0, rtt_samples=0.0,
                        rtt_sum=0.0)
     q_prev = None
     for _ in range(samples):
@@ -54,7 +54,7 @@ def telemetry_rows(samples: int) -> list[dict]:
         if q_prev is not None:
             dep = s["throughput"] * period
             arr = dep + s["q"] - q_prev
-            c["departures"] += dep
+            c["served"] += dep
             c["arrivals"] += arr
             c["busy_time"] += period if s["q"] > 0 and q_prev > 0 else 0.0
             c["marks"] += s["p"] * arr

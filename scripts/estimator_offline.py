@@ -18,9 +18,11 @@ The plants do not publish every key of the observation contract yet (docs/tuning
 section 17); until phase 2 adds them, this script derives what it can from what the
 models expose, without changing them:
 
-- ``departures``: the packet model's counter; fluid and per-flow models: the sum of
-  ``throughput`` x sample period (throughput is the departures of the last period);
-- ``arrivals``: the packet model's counter; otherwise departures + drops + (q - q_0);
+- ``served``: the packet model's ``departures`` (frames started: on main it has no byte
+  count; issue 18's ``served`` counts bytes over the packet size, which matters where flows
+  churn, docs/tuning.md 17.5); fluid and per-flow models: the sum of ``throughput`` x
+  sample period (throughput is what left in the last period);
+- ``arrivals``: the packet model's counter; otherwise served + drops + (q - q_0);
 - ``busy_time``: a sample period counts as busy when the queue was backlogged at both
   ends (q > 0 at t_{k-1} and t_k; packet model: and q_mean > 0), what a queue that
   cannot see its transmitter knows (PIE's departure-rate estimate uses the same idea);
@@ -100,7 +102,7 @@ def observations(tr, model: str, period: float):
     drops = tr["drops"]
     t = tr["t"]
     return [NetworkObservation(t=float(t[k]), q=float(q[k]), q_mean=float(q_mean[k]),
-                               arrivals=float(arr[k]), departures=float(dep[k]),
+                               arrivals=float(arr[k]), served=float(dep[k]),
                                busy_time=float(busy[k]), marks=float(marks[k]), drops=float(drops[k]),
                                flows_seen=float(flows[k]), rtt_samples=float(n_rtt[k]),
                                rtt_sum=float(rtt_sum[k]))

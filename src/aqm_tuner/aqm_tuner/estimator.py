@@ -11,7 +11,7 @@ a state (``live``, ``held``: no information for ``hold_time`` s, the last estima
 is kept; ``starting``: not enough information yet).
 
 Every quantity is a ratio of exponentially discounted sums of per-sample increments,
-``theta = sum w_k a_k / sum w_k b_k`` (C: departures over busy time; the signal
+``theta = sum w_k a_k / sum w_k b_k`` (C: packets served over busy time; the signal
 fraction: marks and drops over arrivals; R: the RTT samples' sum over their count;
 ...), with the discount ``exp(-dt / tc)`` applied only by samples that carry
 information about that quantity: a sample without any (an idle link says nothing
@@ -80,11 +80,15 @@ OBSERVATION_KEYS = (
     ObservationKey("arrivals", "packets", "counter",
                    "packets that arrived at the bottleneck queue (marked, dropped or queued)",
                    "packet"),
-    ObservationKey("departures", "packets", "counter",
-                   "packets whose transmission on the bottleneck link started", "packet"),
+    ObservationKey("served", "packets", "counter",
+                   "what the bottleneck link has transmitted, in full packets (bytes over the "
+                   "packet size: a short frame counts for its share)", "(issue 18: every model)"),
     ObservationKey("busy_time", "s", "counter",
                    "time the bottleneck link was transmitting (a fluid link serving r < C "
                    "counts r/C of the time)", ""),
+    ObservationKey("utilisation", "", "instant",
+                   "share of the last sample period the link was busy (used when busy_time is "
+                   "not published)", "fluid, flows, packet (issue 18: the busy share on every model)"),
     ObservationKey("marks", "packets", "counter", "packets the router marked (ECN CE)",
                    "flows (marks delivered to the flows), packet"),
     ObservationKey("drops", "packets", "counter",
@@ -98,7 +102,7 @@ OBSERVATION_KEYS = (
     ObservationKey("rtt_sum", "s", "counter", "sum of those RTT samples", ""),
 )
 
-_COUNTERS = ("arrivals", "departures", "busy_time", "marks", "drops", "rtt_samples", "rtt_sum")
+_COUNTERS = ("arrivals", "served", "busy_time", "marks", "drops", "rtt_samples", "rtt_sum")
 
 
 def _num(x: Any) -> float:
@@ -124,10 +128,12 @@ class NetworkObservation:
         Sample time [s].
     q, q_mean : float
         Queue at t, and its time average over the last sample period [packets].
-    arrivals, departures, marks, drops : float
-        Cumulative packet counts at the bottleneck.
+    arrivals, served, marks, drops : float
+        Cumulative packet counts at the bottleneck (served: in full packets).
     busy_time : float
         Cumulative time the bottleneck link was transmitting [s].
+    utilisation : float
+        Busy share of the last sample period (the busy time when ``busy_time`` is NaN).
     flows_seen : float
         Distinct flows seen arriving in the plant's flow window [flows].
     rtt_samples, rtt_sum : float
@@ -138,8 +144,9 @@ class NetworkObservation:
     q: float = NAN
     q_mean: float = NAN
     arrivals: float = NAN
-    departures: float = NAN
+    served: float = NAN
     busy_time: float = NAN
+    utilisation: float = NAN
     marks: float = NAN
     drops: float = NAN
     flows_seen: float = NAN
@@ -164,8 +171,8 @@ _TC = {"min": 0.01, "max": 3600.0}
 
 #: the estimator's parameters (ROS names; the tuner node registers them in phase 2)
 ESTIMATOR_PARAMS = [
-    ParamSpec("estimate.capacity_tc", 1.0, "time constant of the capacity estimate C (departures "
-              "over busy time), counted over samples in which the link was busy", "s", **_TC),
+    ParamSpec("estimate.capacity_tc", 1.0, "time constant of the capacity estimate C (packets "
+              "served over busy time), counted over samples in which the link was busy", "s", **_TC),
     ParamSpec("estimate.flows_tc", 1.0, "time constant of the counted flows N (flows_seen), over "
               "samples with arrivals", "s", **_TC),
     ParamSpec("estimate.signal_tc", 5.0, "time constant of the signal fraction p (marks and drops "
@@ -330,7 +337,7 @@ class NetworkEstimate:
     N : Estimate
         Flows [flows]: ``N_count`` or ``N_window`` (:attr:`EstimatorSettings.flows`).
     C : Estimate
-        Capacity [packets/s]: departures per busy second.
+        Capacity [packets/s]: packets served per busy second.
     Tp : Estimate
         Propagation delay [s]: ``R - q/C`` over the RTT samples (at least 0).
     N_count, N_window : Estimate
@@ -562,8 +569,11 @@ class NetworkEstimator:
         self.samples += 1
         exp = math.exp
         lam_c, lam_n, lam_p, lam_r = (exp(-dt / tc) for tc in self._tc)
-        dep, busy, arr = d["departures"], d["busy_time"], d["arrivals"]
-        # utilisation and capacity: the link's own departures while it was busy
+        dep, busy, arr = d["served"], d["busy_time"], d["arrivals"]
+        if busy != busy:          # no busy-time counter: the period's busy share
+            u = _valid(obs.utilisation)
+            busy = min(u, 1.0) * dt if u <= 1.0 + 1e-9 else NAN
+        # utilisation and capacity: what the link served while it was busy
         if busy == busy:
             self._util.add(busy, dt, lam_c, t)
             if busy > 0.0 and dep == dep:
@@ -666,6 +676,8 @@ class NetworkEstimator:
         se = w.se(value)
         if se == se and se < floor:
             se = floor
+        if not se <= MAX_VALUE:        # a floor over a vanishing window (a busy time of 1e-313 s)
+            se = NAN
         return value, se, w.state(t, self.settings.hold_time), t - w.t_info
 
     def _make(self, t: float) -> NetworkEstimate:

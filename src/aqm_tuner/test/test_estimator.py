@@ -10,8 +10,8 @@ from the estimator):
   packet that entered the queue at s = t - RTT: ``RTT = q(s)/C + Tp`` (solved for s),
   plus independent Gaussian jitter; N, C, Tp may step.
 - ``md1_stream``: Poisson arrivals at rate lambda < C into a FIFO served in 1/C s per
-  packet, simulated packet by packet: busy periods and idle gaps, departures, the
-  exact busy time; each packet's RTT is Tp plus its waiting and service time, sampled
+  packet, simulated packet by packet: busy periods and idle gaps, the packets served
+  (transmissions started), the exact busy time; each packet's RTT is Tp plus its waiting and service time, sampled
   when its ack arrives (Tp after its service).
 """
 
@@ -72,7 +72,7 @@ def fluid_stream(C=250.0, N=40.0, Tp=0.3, q0=100.0, duration=30.0, A=20.0, perio
     rtt = n_rtt * (queue(s) / Cs + Tps) + rng.normal(0.0, jitter, t.size) * np.sqrt(n_rtt)
     busy = np.full_like(t, DT)
     busy[0] = 0.0
-    cum = {k: np.cumsum(v) for k, v in dict(arrivals=arr, departures=dep, busy_time=busy,
+    cum = {k: np.cumsum(v) for k, v in dict(arrivals=arr, served=dep, busy_time=busy,
                                            marks=marks.astype(float), rtt_samples=n_rtt,
                                            rtt_sum=rtt).items()}
     obs = [NetworkObservation(t=float(t[k]), q=float(q[k]), drops=0.0, flows_seen=float(Ns[k]),
@@ -104,7 +104,7 @@ def md1_stream(C=250.0, lam=150.0, Tp=0.2, duration=40.0, seed=0, idle=None):
         busy = float(np.sum(np.clip(tk - start[:n_dep], 0.0, s)))
         q = float(n_arr - n_dep)                 # waiting, not in service
         n_rtt = np.searchsorted(acked, tk, side="right")
-        obs.append(NetworkObservation(t=float(tk), q=q, arrivals=float(n_arr), departures=float(n_dep),
+        obs.append(NetworkObservation(t=float(tk), q=q, arrivals=float(n_arr), served=float(n_dep),
                                       busy_time=busy, marks=0.0, drops=0.0,
                                       flows_seen=3.0 if n_arr else 0.0,
                                       rtt_samples=float(n_rtt), rtt_sum=float(np.sum(rtt[:n_rtt]))))
@@ -216,6 +216,18 @@ def test_partial_load_the_window_route_only_uses_busy_samples():
     assert e.N_window.state == STARTING         # no signal at all: no window-route estimate
 
 
+def test_the_busy_share_stands_in_for_the_busy_time_counter():
+    """A plant that publishes utilisation (the busy share of each period) but no busy_time
+    counter: the same C; a busy share above 1 is not a measurement (C gets nothing)."""
+    obs, _ = fluid_stream(duration=5.0)
+    share = [NetworkObservation(**{**o.__dict__, "busy_time": math.nan, "utilisation": 1.0}) for o in obs]
+    a, b = run(obs)[-1], run(share)[-1]
+    assert b.C.value == pytest.approx(a.C.value, rel=1e-12) and b.C.se == pytest.approx(a.C.se, rel=1e-9)
+    assert b.utilisation == pytest.approx(1.0)
+    bad = [NetworkObservation(**{**o.__dict__, "busy_time": math.nan, "utilisation": 1.5}) for o in obs]
+    assert run(bad)[-1].C.state == STARTING
+
+
 def test_a_restart_is_a_new_baseline_not_a_jump():
     """Time and counters going back (a restarted plant): counted, the estimates kept."""
     obs, _ = fluid_stream(duration=10.0)
@@ -295,16 +307,21 @@ def test_degenerate_streams_give_no_division_by_zero():
     """Zero RTTs, zero departures while busy, a queue with zero capacity: NaN or finite."""
     est = NetworkEstimator()
     for k in range(50):
-        e = est.update(NetworkObservation(t=0.01 * k, q=5.0, arrivals=3.0 * k, departures=0.0,
+        e = est.update(NetworkObservation(t=0.01 * k, q=5.0, arrivals=3.0 * k, served=0.0,
                                           busy_time=0.01 * k, marks=1.0 * k, drops=0.0,
                                           flows_seen=2.0, rtt_samples=2.0 * k, rtt_sum=0.0))
     assert e.C.value == 0.0 and math.isnan(e.N_window.value) and e.Tp.state == STARTING
     assert e.R.value == 0.0 and e.p.value == pytest.approx(1 / 3)
+    # a vanishing busy time (found by the property test below): the floor would be infinite
+    est = NetworkEstimator()
+    for k in range(3):
+        e = est.update(NetworkObservation(t=float(k), served=0.0, busy_time=2.2e-313 * k))
+    assert e.C.value == 0.0 and math.isnan(e.C.se)
 
 
 @settings(max_examples=150, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.tuples(st.floats(0.0, 1e3), st.lists(_value, min_size=10, max_size=10)),
+@given(st.lists(st.tuples(st.floats(0.0, 1e3), st.lists(_value, min_size=11, max_size=11)),
                 min_size=1, max_size=40))
 def test_any_observation_stream_gives_finite_or_nan_estimates(rows):
     """Whatever the observations (NaN, infinities, negative, huge, time going back), update
