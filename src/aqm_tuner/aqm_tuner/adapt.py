@@ -153,8 +153,9 @@ RETUNE_PARAMS = [
     ParamSpec("retune.recheck", 0.02, "the live gains' certificate is computed again when the "
               "estimate has moved by this relative deviation since the last check", min=0.0,
               max=1.0),
-    ParamSpec("retune.period", 0.5, "how often the tuner runs the policy on the newest estimate",
-              "s", min=0.01, max=60.0),
+    ParamSpec("retune.period", 0.5, "how often the tuner runs the policy on the newest estimate "
+              "(in the telemetry's simulated time, so that a lockstep run decides at the same "
+              "samples as the in-process loop)", "s", min=0.01, max=60.0),
 ]
 GUARD_PARAMS = [
     ParamSpec("guard.tolerance", 0.1, "the told network and the estimate disagree when a "
