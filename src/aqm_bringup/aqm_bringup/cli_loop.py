@@ -54,7 +54,8 @@ PARAMETER_FLAGS = {
         "runs the paper's robustness case, config/paper_robustness.yaml"),
     "--model": ParameterFlag(
         PLANT_NODE, "model", "NAME",
-        f"plant model: {' | '.join(MODELS)} ({{param}}; packet = ns-3, installed on first use)"),
+        f"plant model: {' | '.join(MODELS)} ({{param}}; packet = ns-3, installed on first use; linux = "
+        "kernel TCP in real time, needs root, /dev/net/tun and gcc)"),
     "--law": ParameterFlag(CONTROLLER_NODE, "law", "NAME",
                            "control law: pid | pi_hollot | pie | red ({param})"),
     "--seed": ParameterFlag(PLANT_NODE, "seed", "INT", "random seed ({param})"),
@@ -354,11 +355,23 @@ def _event_rows(events, designs) -> list:
 
 
 def _ensure_packet_plant(config) -> None:
-    """``model = packet``: install ns-3 on first use (before ``aqm run`` leaves the network)."""
+    """``model = packet``: install ns-3 on first use (before ``aqm run`` leaves the network);
+    ``model = linux``: refuse, before anything starts, where it cannot run (and build its helper)."""
     if config.plant["model"] == "packet":
         from aqm_plant.packet_ns3 import ensure
 
         ensure(install_missing=True)
+    elif config.plant["model"] == "linux":
+        from aqm_plant.linux import LinuxUnavailable, missing
+        from aqm_plant.linux_net import NetworkError, build_helper
+
+        why = missing()
+        if why is not None:
+            raise LinuxUnavailable(why)
+        try:
+            build_helper()
+        except NetworkError as exc:
+            raise LinuxUnavailable(str(exc)) from None
 
 
 def run(args) -> int:
@@ -496,6 +509,10 @@ def _paper_rows(config, design) -> list:
 
     if design is None or config.controller["law"] != "pid":
         return []
+    if config.plant["model"] == "linux":   # in-process is real time too: two more whole runs
+        return [(None, None, "the paper's published PID points are not run on the Linux plant (it runs "
+                 "in real time: each would take the run's length again); aqm compare --plants linux "
+                 "--laws paper_optimum,paper_remark runs them")]
     rows = paper_comparison(config, design)
     if not rows:
         return []

@@ -29,10 +29,13 @@ from .flows import MAX_FLOWS, MAX_MARKS_IN_FLIGHT
 from .router_queue import MAX_HISTORY_STEPS
 from .scenarios import XI_MAX, robust_range
 
-__all__ = ["PLANT_PARAMS", "RUNTIME_PARAMS", "MODELS", "SCENARIOS", "check_plant_values", "flow_options",
+__all__ = ["PLANT_PARAMS", "RUNTIME_PARAMS", "MODELS", "MODEL_VALUES", "SCENARIOS", "check_plant_values", "flow_options",
            "MAX_HISTORY_STEPS", "MAX_FLOWS", "MAX_MARKS_IN_FLIGHT", "N_MAX", "C_MIN", "W_MAX_MAX", "TIME_MAX"]
 
-MODELS = ("fluid", "flows", "packet")
+MODELS = ("fluid", "flows", "packet", "linux")
+#: plant values a model needs whatever a config says: the Linux model runs on the wall clock
+#: only (the sweeps, whose configs are lockstep, add these to its cells)
+MODEL_VALUES: dict[str, dict[str, Any]] = {"linux": {"real_time_factor": 1.0}}
 SCENARIOS = ("constant", "steps", "paper_robustness")
 #: the parameters that may change while the plant runs (effective from the next dt step)
 RUNTIME_PARAMS = ("N", "C", "Tp")
@@ -106,18 +109,27 @@ PLANT_PARAMS: list[ParamSpec] = [
         min=0.0, min_exclusive=True, max=60.0),
     _ro("flows_red_spacing", True, "flows model: with RED's marking codes the router spaces its marks "
         "by Floyd's count (or wait), as the packet model's queue disc, instead of independent marks"),
-    _ro("model", "fluid", "plant model: fluid (Misra-Gong-Towsley), flows (N individual flows) or "
-        "packet (N TCP flows on ns-3; needs `make ns3`)", choices=MODELS),
+    _ro("model", "fluid", "plant model: fluid (Misra-Gong-Towsley), flows (N individual flows), "
+        "packet (N TCP flows on ns-3; needs `make ns3`) or linux (N kernel TCP flows through a "
+        "userspace bottleneck, in real time; needs root, /dev/net/tun and a C compiler)", choices=MODELS),
     # the packet model (ns-3)
     _ro("packet_tcp", "newreno", "packet model: TCP congestion control", choices=("newreno", "cubic")),
-    _ro("packet_ecn", True, "packet model: the flows negotiate ECN (the router marks them; without "
+    _ro("packet_ecn", True, "packet and linux models: the flows negotiate ECN (the router marks them; without "
         "ECN it drops)"),
-    _ro("packet_drop_above", 1.0, "packet and flows models: with p above this the router drops even "
+    _ro("packet_drop_above", 1.0, "packet, flows and linux models: with p above this the router drops even "
         "ECN-capable packets (1 = always mark)", min=0.0, max=1.0),
     _ro("packet_size", 1500, "packet model: bytes of a full frame on the bottleneck (C counts "
         "these); the TCP payload is packet_size - 54", "bytes", min=100, max=65535),
-    _ro("packet_start_spread", 1.0, "packet model: the initial flows start at uniform random times "
+    _ro("packet_start_spread", 1.0, "packet and linux models: the initial flows start at uniform random times "
         "in [0, packet_start_spread]", "s", min=0.0),
+    # the Linux model (kernel TCP in network namespaces; docs/plant.md, "The Linux model")
+    _ro("linux_tcp", "reno", "linux model: the senders' congestion control, set on each socket "
+        "(TCP_CONGESTION)", choices=("reno", "cubic", "bbr")),
+    _ro("linux_mtu", 1000, "linux model: the MTU of every link, so the size of a full packet on the "
+        "bottleneck (C counts packets of this many bytes)", "bytes", min=576, max=1500),
+    _ro("linux_rt_priority", 50, "linux model: SCHED_FIFO priority of the data plane where allowed "
+        "(0 = normal scheduling)", min=0, max=99),
+    _ro("linux_pin", True, "linux model: pin the data plane to the last CPU this process may use"),
     # time
     _ro("dt", 0.001, "integration step", "s", min=1e-6, max=0.1),
     _ro("sample_period", 0.01, "period of the published samples (a whole number of dt steps)", "s",
@@ -221,6 +233,9 @@ def check_plant_values(values: Mapping[str, Any],
     if values["model"] == "packet":
         from .packet import check_packet_values
         check_packet_values(values)
+    elif values["model"] == "linux":
+        from .linux import check_linux_values
+        check_linux_values(values)
     return {"dt_ns": dt_ns, "sample_steps": sample_steps, "resample_steps": resample_steps}
 
 

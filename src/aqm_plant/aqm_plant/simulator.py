@@ -80,6 +80,9 @@ class PlantSimulator:
             from .packet import PacketModel, packet_options
             self.model = PacketModel(**common, **packet_options(v),
                                      rng=np.random.default_rng(flows_seed))
+        elif v["model"] == "linux":    # kernel TCP in real time (docs/plant.md, "The Linux model")
+            from .linux import LinuxModel, linux_options
+            self.model = LinuxModel(**common, **linux_options(v), rng=np.random.default_rng(flows_seed))
         else:
             self.model = FlowModel(**common, Tp_spread=v["Tp_spread"],
                                    rng=np.random.default_rng(flows_seed), **flow_options(v))
