@@ -397,6 +397,10 @@ def _packet_missing() -> str | None:
     return None
 
 
+#: plant models that run on the wall clock (never a default of --plants)
+REAL_TIME_PLANTS = ("linux",)
+
+
 def plant_models() -> dict[str, str | None]:
     """Plant model -> None if it can run in this install, else why not (fluid, flows, packet, ...)."""
     from aqm_plant.params import MODELS
@@ -407,6 +411,10 @@ def plant_models() -> dict[str, str | None]:
             out[m] = f"aqm_plant has no model {m!r} in this version (models: {', '.join(MODELS)})"
         elif m == "packet":
             out[m] = _packet_missing()
+        elif m == "linux":
+            from aqm_plant.linux import missing
+
+            out[m] = missing()
         else:
             out[m] = None
     return out
@@ -521,6 +529,8 @@ def compare(cases: Sequence[str], entries: Sequence[str], plants: Sequence[str],
     how many seeds' trajectories to keep for the figures; ``options``: entry
     options (``decay``: sigma [1/s]).
     """
+    from aqm_plant.params import MODEL_VALUES
+
     from .runner import CellCache, LocalExecutor, run_cells
 
     start = time.perf_counter()
@@ -559,7 +569,7 @@ def compare(cases: Sequence[str], entries: Sequence[str], plants: Sequence[str],
                 ctl = {**v[CONTROLLER_NODE], **designs[c][e]["values"]}
                 for plant in plants:
                     for seed in seeds:
-                        pl = {**v[PLANT_NODE], "model": plant, "seed": int(seed)}
+                        pl = {**v[PLANT_NODE], **MODEL_VALUES.get(plant, {}), "model": plant, "seed": int(seed)}
                         lspecs.append({"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
                                        "q_ref": float(v[TUNER_NODE]["q0"]),
                                        "transient_end": float(min(transient, 0.5 * pl["duration"])),
@@ -643,7 +653,7 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
                         f"{', '.join(ENTRIES)})")
     p.add_argument("--plants", metavar="LIST",
                    help="comma-separated plant models (default: all this install can run: fluid, "
-                        "flows, packet)")
+                        "flows, packet; linux, which runs in real time, only when named)")
     p.add_argument("--seeds", default="3", metavar="N|LIST", help="seeds 1..N, or a list (default 3)")
     p.add_argument("--duration", type=float, metavar="S",
                    help="simulated seconds of every run (default: "
@@ -667,7 +677,8 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
 
 def _resolve(args):
     models = plant_models()
-    runnable = [m for m, why in models.items() if why is None]
+    # the Linux plant runs in real time: only when --plants names it
+    runnable = [m for m, why in models.items() if why is None and m not in REAL_TIME_PLANTS]
     plants = _names(args.plants, models, "plants", runnable)
     for m in plants:
         if models[m] is not None:

@@ -46,7 +46,11 @@ CASES: dict[str, tuple[float, float, float, float]] = {
 #: law -> the ``aqm compare`` entry that sets it up for the case
 LAWS = {"red": "red", "pie": "pie", "pid": "optimum"}
 #: the plant models, the reference first
-MODELS = ("packet", "fluid", "flows")
+MODELS = ("packet", "fluid", "flows", "linux", "linux_cubic")
+#: the plant values of a column that is not a plant model's name: the Linux plant with cubic
+#: (the Linux columns run in real time: never a default, only when --models names them)
+COLUMN_VALUES = {"linux_cubic": {"model": "linux", "linux_tcp": "cubic"}}
+REAL_TIME_COLUMNS = ("linux", "linux_cubic")
 #: metric -> (header, unit, format)
 METRICS = {"q_mean": ("mean queue", "packets", ".4g"), "q_std": ("queue std", "packets", ".3g"),
            "signal_rate": ("signal rate", "signals/packet", ".3g"), "W_mean": ("mean window", "packets", ".3g")}
@@ -86,11 +90,13 @@ def validate_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
            "in_band": float(np.mean(np.abs(q - q_ref) <= 0.1 * q_ref)),
            "timeouts": m.get("timeouts", math.nan)}
     idx = np.flatnonzero(after)
-    for key in ("marks", "drops", "fast_recoveries"):
+    for key in ("marks", "drops", "fast_recoveries", "ecn_reductions"):
         if key in trace:
             c = np.asarray(trace[key], dtype=float)
             out[key] = float(c[idx[-1]] - c[idx[0]])
     out["pW2"] = out["signal_rate"] * out["W_mean"] ** 2
+    if "ecn_reductions" in out and out.get("marks"):
+        out["reductions_per_mark"] = out["ecn_reductions"] / out["marks"]
     return {"metrics": out, "trace": _decimate(trace, ["t", "q", "W"], int(spec.get("trace_points", 1000)))}
 
 
@@ -151,6 +157,14 @@ def case_values(case: str, duration: float, overrides: Sequence[str] = ()) -> di
     return cfg.values
 
 
+def column_plant_values(column: str) -> dict[str, Any]:
+    """The plant values of a model column: its model (and what the model needs to run)."""
+    from aqm_plant.params import MODEL_VALUES
+
+    values = {"model": column, **COLUMN_VALUES.get(column, {})}
+    return {**MODEL_VALUES.get(values["model"], {}), **values}
+
+
 def law_plant_values(law: str) -> dict[str, Any]:
     """Plant values a law brings: PIE drops (even ECN-capable packets) above its ECN threshold."""
     return {"packet_drop_above": PIE_MARK_ECNTH} if law == "pie" else {}
@@ -195,7 +209,7 @@ def validate(cases: Sequence[str], laws: Sequence[str], models: Sequence[str], s
             for model in models:
                 for seed in seeds:
                     law_values = {k: x for k, x in law_plant_values(law).items() if k not in own_plant}
-                    pl = {**v[PLANT_NODE], **law_values, "model": model, "seed": int(seed)}
+                    pl = {**v[PLANT_NODE], **law_values, **column_plant_values(model), "seed": int(seed)}
                     lspecs.append({"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
                                    "q_ref": float(v[TUNER_NODE]["q0"]),
                                    "transient_end": float(min(transient, 0.5 * duration)), "trace_points": 1000})
@@ -256,7 +270,8 @@ def table_rows(res: ValidationResult) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
-_NAMES = {"packet": "packet", "fluid": "fluid", "flows": "per-flow"}
+_NAMES = {"packet": "packet", "fluid": "fluid", "flows": "per-flow", "linux": "linux reno",
+          "linux_cubic": "linux cubic"}
 
 
 def _text_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -297,7 +312,7 @@ def plot_figures(res: ValidationResult, directory: str | os.PathLike) -> list[Pa
     plt = _pyplot()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    colours = {"packet": "k", "fluid": "C0", "flows": "C3"}
+    colours = {"packet": "k", "fluid": "C0", "flows": "C3", "linux": "C2", "linux_cubic": "C4"}
     fig, axes = plt.subplots(len(res.cases), len(res.laws), figsize=(5.2 * len(res.laws), 3.0 * len(res.cases)),
                              squeeze=False, sharex=True)
     for i, c in enumerate(res.cases):
@@ -390,10 +405,11 @@ def document(res: ValidationResult, *, figures: Sequence[str], command: str, ver
              "p is the controller's output, p W² the signal rate times the squared mean window (the "
              "fluid model's equilibrium puts it at 2; meaningful where the queue is steady).", "",
              md_table(["case", "law", "model", "p (mean)", "p W² (signal rate × W²)", "timeouts (whole run)",
-                       "q within ±10 % of q0"],
+                       "q within ±10 % of q0", "window reductions per mark"],
                       [[c, law, _NAMES[m], fmt(res.mean(c, law, m, "p_mean"), ".3g"),
                         fmt(res.mean(c, law, m, "pW2"), ".3g"),
-                        fmt(res.mean(c, law, m, "timeouts"), ".3g"), fmt(res.mean(c, law, m, "in_band"), ".2f")]
+                        fmt(res.mean(c, law, m, "timeouts"), ".3g"), fmt(res.mean(c, law, m, "in_band"), ".2f"),
+                        fmt(res.mean(c, law, m, "reductions_per_mark"), ".2f")]
                        for c in res.cases for law in res.laws for m in res.models]), ""]
     lines += extra
     if figures:
@@ -438,7 +454,9 @@ def _resolve(args):
     from .compare import _seeds, plant_models
 
     avail = plant_models()
-    models = _names(args.models, MODELS, "models") if args.models else [m for m in MODELS if avail.get(m) is None]
+    avail.update({c: avail.get(v["model"]) for c, v in COLUMN_VALUES.items()})
+    models = (_names(args.models, MODELS, "models") if args.models else
+              [m for m in MODELS if avail.get(m) is None and m not in REAL_TIME_COLUMNS])
     for m in models:
         if avail.get(m) is not None:
             raise ParameterError(f"--models: {m!r} cannot run here: {avail[m]}")

@@ -85,7 +85,7 @@ def check_linux_values(values: Mapping[str, Any]) -> None:
 def linux_options(values: Mapping[str, Any]) -> dict[str, Any]:
     """The :class:`LinuxModel` keyword arguments of the plant parameters it shares and its own."""
     return dict(sample_period=values["sample_period"], tcp=values["linux_tcp"], ecn=values["packet_ecn"],
-                drop_above=values["packet_drop_above"], mtu=values["linux_mtu"],
+                drop_above=min(values["packet_drop_above"], values["linux_ecn_overload"]), mtu=values["linux_mtu"],
                 start_spread=values["packet_start_spread"], seed=values["seed"],
                 rt_priority=values["linux_rt_priority"], pin=values["linux_pin"])
 
@@ -174,6 +174,16 @@ class LinuxModel:
     def close(self) -> None:
         """Kill the network's processes now (their namespaces go with them)."""
         self._finalizer()
+
+    def flow_table(self) -> list[dict]:
+        """Every flow now: the senders' TCP_INFO joined with the receivers' (``rx_*``) on the ports."""
+        tx, rx = self.net.flow_table("senders"), self.net.flow_table("receivers")
+        by_port = {r["peer_port"]: r for r in rx}
+        out = []
+        for row in tx:
+            peer = by_port.get(row["local_port"], {})
+            out.append({**row, **{f"rx_{k}": v for k, v in peer.items()}})
+        return out
 
     def pids(self) -> dict[str, int]:
         """The processes of the network (data plane, senders, receivers)."""

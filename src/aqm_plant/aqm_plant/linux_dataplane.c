@@ -8,6 +8,8 @@
  *       exec COMMAND: how the senders' and the receivers' processes start.
  *   linux_dataplane dataplane PPID CTRL_FD TUN_NAME BUFFER MTU C TP SEED DROP_ABOVE RT_PRIO CPU
  *       the same start, then: create the TUN device, and run the data plane.
+ *   linux_dataplane sizes
+ *       print the sizes of the messages (the tests compare them with linux_net.py's).
  *
  * The data plane, per packet read from the TUN device (the forward data path, routed into it
  * by policy routing in the router's namespace): one uniform draw; overflow drop when BUFFER
@@ -462,6 +464,10 @@ static int dataplane(char **argv)
 
 int main(int argc, char **argv)
 {
+    if (argc == 2 && strcmp(argv[1], "sizes") == 0) {   /* the message layouts, for the tests */
+        printf("%zu %zu %zu\n", sizeof(struct sample), sizeof(struct cmd), sizeof(struct ready));
+        return 0;
+    }
     if (argc >= 5 && strcmp(argv[1], "netns-exec") == 0 && strcmp(argv[3], "--") == 0) {
         enter_new_netns(argv[2]);
         execvp(argv[4], argv + 4);

@@ -35,9 +35,9 @@ from typing import Any
 
 __all__ = ["TCP_INFO_FORMAT", "parse_tcp_info", "CA_STATES", "TcpStats", "main"]
 
-#: struct tcp_info (include/uapi/linux/tcp.h) up to tcpi_snd_wnd: 8 u8, 24 u32, 4 u64, 6 u32,
-#: 4 u64, 2 u32, 2 u64, 5 u32 (every field naturally aligned)
-TCP_INFO_FORMAT = "=8B24I4Q6I4Q2I2Q5I"
+#: struct tcp_info (include/uapi/linux/tcp.h) up to tcpi_total_rto_time (Linux 6.7): 8 u8, 24 u32,
+#: 4 u64, 6 u32, 4 u64, 2 u32, 2 u64, 6 u32, 2 u16, 1 u32 (every field naturally aligned)
+TCP_INFO_FORMAT = "=8B24I4Q6I4Q2I2Q6I2HI"
 _TCP_INFO_FIELDS = (
     "state ca_state retransmits probes backoff options wscale flags "
     "rto ato snd_mss rcv_mss unacked sacked lost retrans fackets "
@@ -46,7 +46,8 @@ _TCP_INFO_FIELDS = (
     "pacing_rate max_pacing_rate bytes_acked bytes_received segs_out segs_in "
     "notsent_bytes min_rtt data_segs_in data_segs_out "
     "delivery_rate busy_time rwnd_limited sndbuf_limited delivered delivered_ce bytes_sent bytes_retrans "
-    "dsack_dups reord_seen rcv_ooopack snd_wnd").split()
+    "dsack_dups reord_seen rcv_ooopack snd_wnd rcv_wnd rehash total_rto total_rto_recoveries "
+    "total_rto_time").split()
 _TCP_INFO_SIZE = struct.calcsize(TCP_INFO_FORMAT)
 #: tcpi_ca_state values
 CA_STATES = {0: "open", 1: "disorder", 2: "cwr", 3: "recovery", 4: "loss"}
@@ -113,6 +114,24 @@ class TcpStats:
         self._last.pop(key, None)
 
 
+#: the TCP_INFO fields of a flow table (:func:`flow_record`)
+FLOW_FIELDS = ("state", "ca_state", "options", "backoff", "retransmits", "snd_cwnd", "snd_ssthresh", "rtt",
+               "unacked", "sacked", "lost", "retrans", "total_retrans", "delivered", "delivered_ce",
+               "segs_out", "data_segs_out", "data_segs_in", "bytes_acked", "bytes_received")
+
+
+def flow_record(sock: socket.socket) -> dict[str, int]:
+    """One flow's row of a flow table: its ports and the :data:`FLOW_FIELDS` of its TCP_INFO."""
+    info = tcp_info(sock)
+    row = {k: info[k] for k in FLOW_FIELDS}
+    try:
+        row["local_port"] = sock.getsockname()[1]
+        row["peer_port"] = sock.getpeername()[1]
+    except OSError:
+        row["peer_port"] = 0
+    return row
+
+
 def _send(ctrl: socket.socket, doc: dict) -> None:
     try:
         ctrl.send(json.dumps(doc).encode(), socket.MSG_DONTWAIT)
@@ -160,8 +179,11 @@ def receivers(ctrl: socket.socket, address: str, port: int, ecn: bool) -> int:
     while True:
         for fd, ev in ep.poll(STATUS_PERIOD):
             if fd == ctrl.fileno():
-                if _commands(ctrl) is None:
+                cmds = _commands(ctrl)
+                if cmds is None:
                     return 0
+                if any(c.get("cmd") == "table" for c in cmds):
+                    _send(ctrl, {"table": [flow_record(c) for c in conns.values()]})
             elif fd == lsock.fileno():
                 while True:
                     try:
@@ -246,6 +268,8 @@ class Senders:
             self.pending = sorted(t0 + float(x) for x in c["offsets"])
         elif c.get("cmd") == "flows":
             self.set_count(int(c["n"]))
+        elif c.get("cmd") == "table":
+            _send(self.ctrl, {"table": [flow_record(s) for s in self.flows]})
 
     def fill(self, fd: int) -> None:
         s = next((f for f in self.flows if f.fileno() == fd), None)

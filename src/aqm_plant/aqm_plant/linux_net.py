@@ -302,6 +302,18 @@ class Network:
                     raise NetworkError(f"the {role} process ended{self._exit_text(role)}")
                 self._status[role] = json.loads(raw)
 
+    def flow_table(self, role: str, timeout: float = 5.0) -> list[dict]:
+        """Every flow's ports and TCP_INFO as the ``role`` (senders or receivers) sees it now."""
+        self.tell(role, {"cmd": "table"})
+        deadline = time.monotonic() + timeout
+        while True:
+            doc = json.loads(self._recv(role, max(0.1, deadline - time.monotonic())))
+            if "table" in doc:
+                return doc["table"]
+            self._status[role] = doc
+            if time.monotonic() > deadline:
+                raise NetworkError(f"the {role} process did not send its flow table within {timeout:g} s")
+
     def status(self, role: str) -> dict:
         return self._status[role]
 

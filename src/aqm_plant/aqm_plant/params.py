@@ -130,6 +130,9 @@ PLANT_PARAMS: list[ParamSpec] = [
     _ro("linux_rt_priority", 50, "linux model: SCHED_FIFO priority of the data plane where allowed "
         "(0 = normal scheduling)", min=0, max=99),
     _ro("linux_pin", True, "linux model: pin the data plane to the last CPU this process may use"),
+    _ro("linux_ecn_overload", 0.9, "linux model: with p above this the router drops ECN-capable packets "
+        "too (ECN overload protection, RFC 7567 4.2.1; without it a controller saturated at p = 1 "
+        "can lock the loop: docs/plant.md; 1 = never)", min=0.0, max=1.0),
     # time
     _ro("dt", 0.001, "integration step", "s", min=1e-6, max=0.1),
     _ro("sample_period", 0.01, "period of the published samples (a whole number of dt steps)", "s",
