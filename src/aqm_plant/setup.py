@@ -6,8 +6,9 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    # the packet model's C++ helper, compiled at run time through the ns-3 bindings
-    package_data={package_name: ['*.cpp']},
+    # the packet model's C++ helper (compiled at run time through the ns-3 bindings) and the
+    # Linux model's data plane (compiled with the system C compiler on first use)
+    package_data={package_name: ['*.cpp', '*.c']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

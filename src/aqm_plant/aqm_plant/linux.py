@@ -66,6 +66,10 @@ def check_linux_values(values: Mapping[str, Any]) -> None:
             f"real_time_factor = {rtf!r} ({what}): model = linux runs the kernel's TCP on the wall "
             "clock, real_time_factor must be 1 (aqm run: --real-time-factor 1; otherwise --set "
             "aqm_plant.real_time_factor=1)")
+    if values["pause_at"] != 0.0:
+        raise ParameterError(f"pause_at = {values['pause_at']!r} s: the Linux plant cannot pause once it runs "
+                             "(its flows are the kernel's, on the wall clock); pause_at must be 0 with "
+                             "model = linux")
     if values["q_init"] != 0.0:
         raise ParameterError(f"q_init = {values['q_init']!r} packets: the Linux plant starts with an empty "
                              "queue (q_init must be 0 with model = linux)")

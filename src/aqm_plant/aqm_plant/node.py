@@ -79,6 +79,10 @@ class PlantNode(Node):
     # -- parameters ------------------------------------------------------------------
     def _check(self, candidate, changed) -> str | None:
         """Veto a run-time network change the plant cannot take (nothing is applied)."""
+        if (self.sim is not None and self.sim.values["model"] == "linux" and self.loop.samples > 0
+                and (changed.get("paused") or changed.get("pause_at"))):
+            return ("model = linux runs the kernel's flows on the wall clock: it cannot pause once "
+                    "sample 0 is out (paused and pause_at apply before the start only)")
         network = {k: changed[k] for k in RUNTIME_PARAMS if k in changed}
         if self.sim is None or not network:
             return None      # start-up: PlantSimulator checks every value

@@ -27,6 +27,7 @@ def test_a_linux_plant_set_is_accepted_with_real_time():
     ({"real_time_factor": 0.0}, ["real_time_factor = 0.0", "lockstep", "--real-time-factor 1"]),
     ({"real_time_factor": 10.0}, ["real_time_factor = 10.0", "must be 1"]),
     ({"q_init": 5.0}, ["q_init = 5.0", "empty queue"]),
+    ({"pause_at": 5.0}, ["pause_at = 5.0", "cannot pause"]),
     ({"Tp_spread": 0.1}, ["Tp_spread = 0.1", "one path"]),
     ({"C": 50000.0}, ["C = 50000.0", "<= 20000"]),
     ({"scenario": "steps", "step_C_times": [1.0], "step_C_values": [30000.0]}, ["step_C_values[0] = 30000.0"]),
@@ -104,3 +105,27 @@ def test_the_helper_has_the_message_layouts_of_linux_net():
     out = subprocess.run([str(linux_net.build_helper()), "sizes"], capture_output=True, text=True, check=True)
     sample, cmd, ready = map(int, out.stdout.split())
     assert (sample, cmd, ready) == (linux_net.SAMPLE.size, linux_net._CMD.size, linux_net._READY.size)
+
+
+@pytest.mark.parametrize("what, patch, words", [
+    ("root", {"geteuid": 1000}, ["needs root", "uid 1000"]),
+    ("tun", {"tun": False}, ["/dev/net/tun"]),
+    ("compiler", {"cc": None}, ["C compiler", "apt-get install gcc"]),
+])
+def test_what_is_missing_is_said_in_one_line(monkeypatch, tmp_path, what, patch, words):
+    import os
+    import shutil
+
+    monkeypatch.setattr(os, "geteuid", lambda: patch.get("geteuid", 0))
+    real_exists = os.path.exists
+    monkeypatch.setattr(os.path, "exists", lambda p: patch.get("tun", True) if p == "/dev/net/tun"
+                        else real_exists(p))
+    real_which = shutil.which
+    monkeypatch.setattr(shutil, "which", lambda t: "/usr/bin/" + t if t in ("ip", "nsenter")
+                        else (patch["cc"] if "cc" in patch else real_which(t)))
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))      # no helper built there
+    why = linux_net.missing()
+    assert why is not None and "\n" not in why
+    for w in words:
+        assert w in why
