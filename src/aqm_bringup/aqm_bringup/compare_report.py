@@ -99,7 +99,7 @@ def _kendall(res: CompareResult, case: str, a: str, b: str, metric: str = "ise")
 def claims(res: CompareResult) -> list[Claim]:
     """The paper's claims (and this issue's), with the measured evidence."""
     out = []
-    plants = [p for p in ("fluid", "flows", "packet") if p in res.plants]
+    plants = [p for p in ("fluid", "flows", "packet", "linux") if p in res.plants]
     if "example" in res.cases and "paper_optimum" in res.entries:
         ov = {p: _m(res, "example", "paper_optimum", p, "overshoot") for p in plants}
         ok = all(math.isfinite(v) and v < 2.0 for v in ov.values())
