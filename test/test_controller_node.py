@@ -25,6 +25,7 @@ from aqm_common.interfaces import diagnostic_values  # noqa: E402
 from aqm_common.ros import DiagnosticPublisher, loop_qos, time_msg, time_ns  # noqa: E402
 from aqm_common.timeutil import ns_to_sec  # noqa: E402
 from aqm_pid_controller import make_law  # noqa: E402
+from aqm_pid_controller.streams import CONFIRM  # noqa: E402
 
 NODE = "/aqm_pid_controller"
 STATE = NODE + "/state"
@@ -89,8 +90,13 @@ class Loop:
         return [diagnostic_values(m) for m in self.probe.snapshot(STATE)]
 
 
-def pure(params, samples, changes=None, take_over=None):
-    """What the law computes from the same samples; ``changes`` = {index: set_params values}."""
+def pure(params, samples, changes=None, take_over=None, held=(), held_p=None):
+    """What the law computes from the same samples; ``changes`` = {index: set_params values}.
+
+    ``held``: indices of samples the node holds (a discontinuity of the stamps that has
+    not yet persisted for ``streams.CONFIRM`` samples, docs/controller.md): answered with
+    the held p (``held_p`` when given: a fail-safe value), not given to the law.
+    """
     law = make_law(params)
     if take_over is not None:
         law.take_over(take_over)
@@ -98,6 +104,9 @@ def pure(params, samples, changes=None, take_over=None):
     for k, (t_ns, q) in enumerate(samples):
         if changes and k in changes:
             law.set_params(changes[k])
+        if k in held:
+            out.append(law.p if held_p is None else held_p)
+            continue
         out.append(law.update(ns_to_sec(t_ns), q))
     return out, law
 
@@ -142,8 +151,11 @@ def test_answers_equal_the_pure_law(ros_env, tmp_path, law):
     samples[62:62] = [(samples[61][0] + 5_000_000, math.inf)]
     # one huge finite sample (issue 9 defect 1): above q_max, invalid like NaN
     samples[80:80] = [(samples[79][0] + 5_000_000, 1.7e308)]
+    restart = len(samples)
     samples += queue_samples(40, k0=7)
-    want, law_ref = pure(params, samples)
+    # the reset persists: its first CONFIRM - 1 samples are held (answered with the held p)
+    held = set(range(restart, restart + CONFIRM - 1))
+    want, law_ref = pure(params, samples, held=held)
     assert len(set(want)) > 20                        # the law really moves
     with controller(ros_env, tmp_path, params) as (probe, loop, node):
         loop.exchange(samples, node)
@@ -154,7 +166,8 @@ def test_answers_equal_the_pure_law(ros_env, tmp_path, law):
         last = loop.states()[-1]
         assert last["p"] == want[-1] and last["law"] == law
         assert last["invalid_samples"] == 4.0 and last["resets"] == 1.0
-        assert last["samples"] == float(law_ref.samples) == 130.0
+        assert last["held_samples"] == float(len(held)) and last["foreign_samples"] == 0.0
+        assert last["samples"] == float(law_ref.samples) == 130.0 - len(held)
         assert last["latency"] > 0.0 and last["dt"] == pytest.approx(0.01, rel=1e-9)
         if law == "pid":
             assert PID_STATE_KEYS <= set(last)
@@ -218,7 +231,10 @@ def test_stale_input_fail_safe_and_recovery(ros_env, tmp_path, mode):
     first = queue_samples(30)
     # the samples resume 3 s (of stamps) later: a gap, so nothing is integrated over it
     second = queue_samples(30, t0_ns=first[-1][0] + 3_000_000_000, k0=30)
-    want, _ = pure(params, first + second)
+    # the gap reaches the law once it persisted (streams.CONFIRM samples): the first
+    # samples after it are held, answered with the held p (the fail-safe's)
+    want, _ = pure(params, first + second, held=set(range(30, 30 + CONFIRM - 1)),
+                   held_p=None if mode == "hold" else 0.4)
     with controller(ros_env, tmp_path, params) as (probe, loop, node):
         loop.exchange(first, node)
         before = time.time_ns()

@@ -74,6 +74,10 @@ def sample_row(t_ns: int, plant_sample: Mapping[str, Any], p: float,
 def trace_from_mcap(path, namespace: str = "") -> Trace:
     """Read an ``aqm run`` recording into a :class:`Trace` (rows = recorded queue samples).
 
+    When the plant's telemetry was recorded, the rows are the queue samples whose
+    stamp has telemetry, with the telemetry's q: messages of another publisher on
+    ``queue_length`` (strays) are not rows.
+
     ``namespace`` is the loop's (``/router1``: its topics and its ``/router1/clock``).
     ``Trace.designs`` holds every design the tuner published during the run, in order.
     """
@@ -124,7 +128,10 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
                 designs.append((last_clock, design))
     rows = []
     for k in order:
+        if tel and k not in tel:
+            continue     # not a sample of the plant (another publisher on the topic: a stray)
         row = sample_row(k, tel.get(k, {}), marks.get(k, math.nan), state.get(k))
-        row["q"] = queue[k]
+        # the plant's q (a stray with the stamp of one of its samples cannot replace it)
+        row["q"] = tel[k]["q"] if "q" in tel.get(k, {}) else queue[k]
         rows.append(row)
     return Trace(rows_to_columns(rows), designs, counts)

@@ -175,10 +175,14 @@ class Law:
         """``p`` clamped to the output limits [p_min, p_max]."""
         return clamp(p, self.p_min, self.p_max)
 
+    def admissible(self, t: float, q: float) -> bool:
+        """Whether the guard takes the sample (not ``invalid``): q in [0, q_max], t finite."""
+        # comparisons are False for NaN: this also refuses q = nan
+        return 0.0 <= q <= self.q_max and -math.inf < t < math.inf
+
     def update(self, t: float, q: float) -> float:
         """Process the queue sample q [packets] stamped t [s]; return p in [p_min, p_max]."""
-        # comparisons are False for NaN: this also refuses q = nan
-        if not (0.0 <= q <= self.q_max and -math.inf < t < math.inf):
+        if not self.admissible(t, q):
             self.invalid_samples += 1
             self.kind = "invalid"
             return self._p

@@ -5,7 +5,10 @@ A thin adapter around :func:`aqm_pid_controller.registry.make_law` and
 docs/interfaces.md, details: docs/controller.md):
 
 - subscribes ``queue_length`` (geometry_msgs/PointStamped, ``point.x`` = q
-  [packets], ``header.stamp`` = sample time) and answers every sample, valid
+  [packets], ``header.stamp`` = sample time) with the publisher's GID in the
+  message info (:mod:`aqm_common.publisher_gid`), locks onto one publisher's
+  stream (:mod:`aqm_pid_controller.streams`: another publisher's samples are
+  counted and not answered) and answers every sample of that stream, valid
   or not, with one ``mark_probability`` (PointStamped, ``point.x`` = p,
   ``point.y`` = the law's marking code, ``header.stamp`` = the sample's stamp,
   a zero stamp included), computed as ``law.update(ns_to_sec(stamp_ns), q)``,
@@ -40,6 +43,7 @@ from rclpy.node import Node
 
 from aqm_common.interfaces import (CONTROLLER_NODE, CONTROLLER_STATE_TOPIC, MARK_TOPIC, QUEUE_TOPIC,
                                    diagnostic_values)
+from aqm_common.publisher_gid import create_subscription_with_publisher_gid, publisher_gid_supported
 from aqm_common.ros import DiagnosticPublisher, NodeParameters, loop_qos, run_node, time_msg, time_ns
 from aqm_common.timeutil import ns_to_sec
 
@@ -51,6 +55,8 @@ __all__ = ["ControllerNode", "main"]
 
 #: the stale check runs every stale_timeout / STALE_CHECKS_PER_TIMEOUT (at most every 0.25 s)
 STALE_CHECKS_PER_TIMEOUT = 4
+#: [wall s] at most one warning about another publisher's samples per period
+FOREIGN_WARN_PERIOD = 5.0
 
 
 class ControllerNode(Node):
@@ -75,7 +81,14 @@ class ControllerNode(Node):
             # the executor takes the telemetry first
             self._telemetry_sub = self.create_subscription(DiagnosticArray, topic,
                                                            self._on_telemetry, qos)
-        self._sub = self.create_subscription(PointStamped, QUEUE_TOPIC, self._on_queue, qos)
+        self._sub = create_subscription_with_publisher_gid(self, PointStamped, QUEUE_TOPIC,
+                                                           self._on_queue, qos)
+        no_gid = publisher_gid_supported()
+        if no_gid is not None:
+            self.get_logger().warning(f"no publisher GID with the queue samples ({no_gid}): "
+                                      "every publisher on the topic counts as one stream")
+        self._locks = 0
+        self._foreign_warned = -math.inf
         self._timer = None
         self._make_timer()
         takeover = (f", take-over from {self._telemetry_sub.topic_name}"
@@ -96,7 +109,11 @@ class ControllerNode(Node):
             self._zero_base_ns = None
         sup = self.sup
         failsafe = sup.failsafe
-        p = sup.answer(t, msg.point.x, info.get("publication_sequence_number"))
+        p = sup.answer(t, msg.point.x, info.get("publication_sequence_number"),
+                       info.get("publisher_gid"), received)
+        if p is None:     # another publisher's sample: counted, not answered
+            self._warn_foreign(info.get("publisher_gid"), received)
+            return
         self._publish(stamp, p)
         # everything below comes after the answer is out
         sup.answered(ns_to_sec(self._clock.now().nanoseconds), received, time.perf_counter())
@@ -106,6 +123,29 @@ class ControllerNode(Node):
             self.get_logger().info("valid queue samples again: fail-safe ended")
         if self._telemetry_sub is not None and not sup.takeover_open:
             self._end_takeover()
+        if sup.streams.locks != self._locks:
+            self._log_lock(info.get("publisher_gid"))
+
+    def _log_lock(self, gid) -> None:
+        streams = self.sup.streams
+        first = self._locks == 0
+        self._locks = streams.locks
+        who = gid.hex() if isinstance(gid, bytes) else "unknown (no GID)"
+        if first:
+            self.get_logger().info(f"locked onto the queue samples of publisher {who}")
+        else:
+            self.get_logger().warning(f"publisher {who} took over {self._sub.topic_name} "
+                                      f"(stream {streams.locks})")
+
+    def _warn_foreign(self, gid, now: float) -> None:
+        """Say that another publisher's samples are ignored: the first, then at most every 5 s."""
+        if now - self._foreign_warned < FOREIGN_WARN_PERIOD:
+            return
+        self._foreign_warned = now
+        who = gid.hex() if isinstance(gid, bytes) else "unknown"
+        self.get_logger().warning(
+            f"ignored a queue sample of publisher {who}: locked onto another publisher's stream "
+            f"({self.sup.streams.foreign_samples} foreign samples so far)")
 
     def _zero_stamp_time(self) -> float:
         """The law's time [s] of a zero-stamped sample.

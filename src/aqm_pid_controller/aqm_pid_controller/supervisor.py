@@ -17,8 +17,11 @@ ROS wrapper rather than in the PID:
   interval and the latency from the callback's entry to the published answer
   (last, mean, median, p99, min, max; the summary is recomputed every
   :data:`REFRESH` samples).
-- lost samples: gaps in the publication sequence numbers of the queue
-  messages (Fast DDS fills them in the message info of every sample): samples
+- the lock on the plant's stream (:class:`aqm_pid_controller.streams.StreamLock`):
+  samples of another publisher are counted and ignored (not answered), a
+  discontinuity of the locked stream reaches the law only when it persists;
+  lost samples are the gaps in the publication sequence numbers of the locked
+  stream (Fast DDS fills them in the message info of every sample): samples
   the middleware dropped before the controller took them.
 - the take-over: a controller that starts while a loop runs takes over from
   the p the plant applies (its telemetry key ``p``) instead of from the zero
@@ -29,7 +32,8 @@ ROS wrapper rather than in the PID:
 
 One sample in the node::
 
-    p = sup.answer(t, q, sequence=seq)     # the decision
+    p = sup.answer(t, q, sequence=seq, publisher=gid, now=received)  # the decision
+    if p is None: return                   # another publisher's sample: no answer
     ...publish p...
     sup.answered(arrival, received)        # bookkeeping after the answer is out
     if sup.state_due(): ...publish sup.state()...
@@ -42,6 +46,7 @@ from collections import deque
 from typing import Any, Mapping
 
 from .law import Law
+from .streams import ACCEPT, FOREIGN, StreamLock
 
 __all__ = ["LawSupervisor", "WindowStats", "WINDOW", "REFRESH", "SEQUENCE_UNSUPPORTED"]
 
@@ -110,13 +115,12 @@ class LawSupervisor:
         self.dt_stats = WindowStats(window)
         self.latency_stats = WindowStats(window)
         self.failsafe_entries = 0
-        self.lost_samples = 0
+        self.streams = StreamLock(law.values["stale_timeout"])
         #: the p in force the law took over from at its first sample (nan: it started fresh)
         self.takeover_p = _NAN
         self._failsafe = False
         self._arrival_prev: float | None = None
         self._valid = False
-        self._seq_prev: int | None = None
         self._offered: float | None = None
         self._takeover_open = True
         self._answers = 0
@@ -126,6 +130,9 @@ class LawSupervisor:
     def _configure(self) -> None:
         v = self.law.values
         self.stale_timeout = v["stale_timeout"]
+        streams = getattr(self, "streams", None)
+        if streams is not None:
+            streams.stale_timeout = self.stale_timeout
         self.failsafe_value = v["failsafe_p"] if v["failsafe"] == "value" else None
         self.state_decimation = v["state_decimation"]
 
@@ -138,22 +145,28 @@ class LawSupervisor:
         self._configure()
 
     # ----------------------------------------------------------------- one sample
-    def answer(self, t: float, q: float, sequence: int | None = None) -> float:
-        """The answer to the queue sample q [packets] stamped t [s]: p in [p_min, p_max].
+    def answer(self, t: float, q: float, sequence: int | None = None, publisher: Any = None,
+               now: float = 0.0) -> float | None:
+        """The answer to the queue sample q [packets] stamped t [s]: p in [p_min, p_max], or None.
 
-        ``sequence``: the publication sequence number of the sample's message
-        (None or :data:`SEQUENCE_UNSUPPORTED` when the middleware gives none);
-        a jump counts the samples in between as lost.  A sequence number not
-        above the previous one starts the count again (a new publisher).  An
-        invalid sample is answered with the held p (the fail-safe value while
-        the fail-safe is active); a valid one ends the fail-safe.
+        ``publisher``: the sample's publisher (its GID; None when unknown),
+        ``now`` [wall s, monotonic]: its arrival, ``sequence``: the
+        publication sequence number of its message (None or
+        :data:`SEQUENCE_UNSUPPORTED` when the middleware gives none).  The
+        :class:`~aqm_pid_controller.streams.StreamLock` judges it first: None
+        for another publisher's sample (it is not to be answered); the held p
+        for a discontinuity of the locked stream that has not yet persisted;
+        otherwise the law's answer.  An invalid sample is answered with the
+        held p (the fail-safe value while the fail-safe is active); a valid one
+        ends the fail-safe.
         """
-        if sequence is not None and sequence != SEQUENCE_UNSUPPORTED:
-            prev = self._seq_prev
-            if prev is not None and sequence > prev + 1:
-                self.lost_samples += sequence - prev - 1
-            self._seq_prev = sequence
+        if sequence == SEQUENCE_UNSUPPORTED:
+            sequence = None
         law = self.law
+        verdict = self.streams.judge(publisher, t, law.admissible(t, q), now, sequence)
+        if verdict != ACCEPT:
+            self._valid = False
+            return None if verdict == FOREIGN else self.p
         first = self._takeover_open and law.samples == 0
         if first and self._offered is not None:
             law.take_over(self._offered)
@@ -169,6 +182,11 @@ class LawSupervisor:
             self._failsafe = False
             return p
         return self.p
+
+    @property
+    def lost_samples(self) -> int:
+        """Queue samples of the locked streams the middleware dropped (sequence gaps)."""
+        return self.streams.lost_samples
 
     def answered(self, arrival: float, received: float | None = None,
                  now: float | None = None) -> None:
@@ -255,4 +273,5 @@ class LawSupervisor:
                 "latency_median": lat["median"], "latency_p99": lat["p99"],
                 "latency_max": lat["max"], "failsafe": 1.0 if self._failsafe else 0.0,
                 "failsafe_entries": float(self.failsafe_entries),
-                "lost_samples": float(self.lost_samples), "takeover_p": self.takeover_p}
+                "lost_samples": float(self.streams.lost_samples), **self.streams.state(),
+                "takeover_p": self.takeover_p}

@@ -6,6 +6,7 @@ import pytest
 
 from aqm_pid_controller import make_law
 from aqm_pid_controller.registry import LAW_CLASSES
+from aqm_pid_controller.streams import CONFIRM
 from aqm_pid_controller.supervisor import REFRESH, SEQUENCE_UNSUPPORTED, LawSupervisor, WindowStats
 
 ALL_LAWS = sorted(LAW_CLASSES)
@@ -38,7 +39,11 @@ def test_fail_safe_never_changes_what_the_law_computes(name):
     samples = samples[:50] + [(t + 5.0, q) for t, q in samples[50:]]   # a gap in the stamps
     kw = {"law": name, **ACTIVE, "failsafe": "value", "failsafe_p": 0.7}
     law = make_law(kw)
-    ref = [law.update(t, q) for t, q in samples]
+    # the gap reaches the law only once it persists (streams.CONFIRM samples in a row):
+    # the first two samples after it are held, answered with the held p (the fail-safe's)
+    held = CONFIRM - 1
+    ref = [law.update(t, q) for t, q in samples[:50]] + [0.7] * held + [
+        law.update(t, q) for t, q in samples[50 + held:]]
     sup = supervised(kw)
     got = []
     for k, (t, q) in enumerate(samples):
@@ -47,6 +52,7 @@ def test_fail_safe_never_changes_what_the_law_computes(name):
         if k == 49:
             assert sup.check_stale(t + 1.5) == 0.7 and sup.failsafe and sup.p == 0.7
     assert got == ref and not sup.failsafe
+    assert sup.state()["held_samples"] == held
     assert sup.law.state() == law.state()          # the law's state too
 
 
@@ -191,10 +197,13 @@ def test_take_over_only_at_the_very_first_sample():
     """A reset (backward stamps) later starts from the zero state, as aqm simulate does."""
     sup = supervised(ACTIVE)
     sup.offer_takeover({"p": 0.4, "samples": 9.0})
-    drive(sup, sequence(30))
+    last = drive(sup, sequence(30))[-1]
     restart = sequence(30, t0=1.0)
     law = make_law(ACTIVE)
-    assert drive(sup, restart) == [law.update(t, q) for t, q in restart]
+    # the backward jump persists for CONFIRM samples, the first ones are held
+    held = CONFIRM - 1
+    assert drive(sup, restart) == [last] * held + [law.update(t, q) for t, q in restart[held:]]
+    assert sup.law.resets == 1
 
 
 # ------------------------------------------------------------------ decimation
