@@ -1,6 +1,7 @@
 """The aqm_plant executable as a process: topics, stamps, lockstep, parameters, shutdown."""
 
 import math
+import os
 import signal
 import threading
 import time
@@ -332,3 +333,39 @@ def test_clean_shutdown_on_signal(ros_env, tmp_path, sig):
     log = node.log_path.read_text()
     assert status == 0, log
     assert "Traceback" not in log
+
+
+def test_real_time_plant_resynchronises_after_a_stall(ros_env, tmp_path):
+    """Issue 18, defect 4: SIGSTOP / SIGCONT of a real-time plant. Before the fix it caught up
+    the lost time at 1.2-1.8x wall speed (100 samples per tick); now it resynchronises to the
+    wall clock at once, counts the wall time it did not catch up and logs it once."""
+    stop = 3.0
+    with Probe(ros_env) as probe:
+        probe.subscribe(TELEMETRY, DiagnosticArray)
+        node = start_node("aqm_plant", ros_env, tmp_path,
+                          params={"real_time_factor": 1.0, "wait_for_controller": 0.0, "p_init": 0.1})
+        assert wait_until(lambda: len(probe.snapshot(TELEMETRY)) >= 50, START), node.output()
+        os.kill(node.pid, signal.SIGSTOP)
+        time.sleep(stop)
+        os.kill(node.pid, signal.SIGCONT)
+        resumed = time.monotonic()
+        n0 = len(probe.snapshot(TELEMETRY))
+        assert wait_until(lambda: any(diagnostic_values(m)["stalls"] >= 1.0
+                                      for m in probe.snapshot(TELEMETRY)[n0:]), 10.0), node.output()
+        t_resumed = diagnostic_values(probe.snapshot(TELEMETRY)[n0])["t"]
+        time.sleep(1.5)
+        msgs = [diagnostic_values(m) for m in probe.snapshot(TELEMETRY)]
+        window = time.monotonic() - resumed
+        assert node.stop() == 0
+    last = msgs[-1]
+    assert last["stalls"] == 1.0
+    # the wall time not caught up: about the stop (the plant was a few ms behind already)
+    assert stop - 0.5 < last["skipped_time"] < stop + 1.0, last
+    # no catch-up: simulated time advanced no faster than the wall clock after the resume
+    # (catching up the 3 s would have put it ~3 s ahead of the wall time within a second)
+    assert last["t"] - t_resumed <= window + 0.2, (last["t"], t_resumed, window)
+    # stamps continuous: one sample period apart throughout
+    ts = [m["t"] for m in msgs]
+    assert all(abs(b - a - 0.01) < 1e-9 for a, b in zip(ts, ts[1:]))
+    out = node.output()
+    assert out.count("stalled:") == 1 and "resynchronised to the wall clock" in out, out

@@ -28,7 +28,12 @@ its reliable readers are ready and sample 0 is not lost), *running*,
 - real time (``real_time_factor`` > 0): sample k is due at wall time
   ``start + k * sample_period / real_time_factor``; each tick publishes the
   samples that are due (at most ``CATCH_UP`` per tick), each advance with the p
-  that arrived last.
+  that arrived last.  A plant more than ``RESYNC`` wall seconds behind its
+  schedule (a stall: SIGSTOP, a suspended machine, a long GC) does not catch up:
+  it resynchronises to the wall clock (the next sample is due now), counts the
+  wall time it did not catch up (``stalls``, ``skipped_time``) and logs it once
+  per stall.  Simulated time goes on from where it stopped, so the stamps stay
+  continuous and the controller sees no gap.
 - ``paused``: simulated time stands still and nothing is published; what was
   due (sample 0, the awaited step, the sample held by ``pause_at``) happens on
   resume.  In real time the paused wall time is not caught up.  ``pause_at``
@@ -51,7 +56,7 @@ from aqm_common.timeutil import ns_to_sec, sec_to_ns
 from .simulator import MARKING_CODES, PlantSimulator
 
 __all__ = ["PlantIO", "PlantProtocol", "Phase", "Held", "WARN_INTERVAL", "SETTLE", "CATCH_UP",
-           "POLL", "MIN_TICK"]
+           "RESYNC", "POLL", "MIN_TICK"]
 
 #: wall seconds between two warnings about refused p values
 WARN_INTERVAL = 5.0
@@ -59,6 +64,10 @@ WARN_INTERVAL = 5.0
 SETTLE = 0.2
 #: most samples published by one tick when catching up (real time)
 CATCH_UP = 100
+#: [wall s] real time: a plant further behind its schedule resynchronises instead of
+#: catching up (issue 18, defect 4: after a 5 s SIGSTOP it caught up at 1.2-1.8x wall
+#: speed for ~10 s and the loop oscillated for ~20 s)
+RESYNC = 0.5
 #: longest tick period [wall s]: the start-up check and the lockstep timeout are polled
 POLL = 0.02
 #: shortest tick period [wall s]
@@ -151,6 +160,9 @@ class PlantProtocol:
         self.samples = 0
         self.lockstep_misses = 0
         self.late_answers = 0
+        #: real time: stalls resynchronised, and the wall time [s] they did not catch up
+        self.stalls = 0
+        self.skipped_time = 0.0
         self._q_sum = 0.0
         self._util_sum = 0.0
         self._bad_since_warn = 0
@@ -315,6 +327,9 @@ class PlantProtocol:
         elapsed = (now - self._wall_start) * self.real_time_factor
         due = int(elapsed * 1e9 // sim.sample_period_ns)
         k = sim.t_ns // sim.sample_period_ns
+        if (due - k) * self._interval > RESYNC:
+            self._resync(now, k)
+            due = k + 1
         for _ in range(min(due - k, CATCH_UP)):
             sim.advance()
             if sim.finished:
@@ -323,6 +338,18 @@ class PlantProtocol:
             if self._pause_due():
                 return
             self._publish(now)
+
+    def _resync(self, now: float, k: int) -> None:
+        """After a stall: sample k + 1 is due now; what the schedule skipped is counted, once."""
+        start = now - (k + 1) * self._interval
+        skipped = start - self._wall_start
+        self._wall_start = start
+        self.stalls += 1
+        self.skipped_time += skipped
+        self.io.log("warning", f"stalled: {skipped:.3f} s of wall time behind the schedule at "
+                    f"t = {ns_to_sec(self.sim.t_ns):g} s; resynchronised to the wall clock "
+                    f"instead of catching up (simulated time goes on from there; "
+                    f"{self.stalls} stall(s), {self.skipped_time:.3f} s skipped in all)")
 
     # -- output --------------------------------------------------------------------------
     def _publish(self, now: float) -> None:
@@ -335,6 +362,8 @@ class PlantProtocol:
         s["samples"] = float(self.samples)
         s["lockstep_misses"] = float(self.lockstep_misses)
         s["late_answers"] = float(self.late_answers)
+        s["stalls"] = float(self.stalls)
+        s["skipped_time"] = self.skipped_time
         if self.lockstep:
             self.awaiting_ns = t_ns
             self._deadline = now + self.lockstep_timeout

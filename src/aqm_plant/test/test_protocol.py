@@ -10,7 +10,7 @@ import math
 
 import pytest
 
-from aqm_plant.protocol import (CATCH_UP, MIN_TICK, POLL, SETTLE, WARN_INTERVAL, Held, Phase,
+from aqm_plant.protocol import (CATCH_UP, MIN_TICK, POLL, RESYNC, SETTLE, WARN_INTERVAL, Held, Phase,
                                 PlantProtocol)
 from aqm_plant.simulator import PlantSimulator
 
@@ -310,15 +310,39 @@ def test_real_time_samples_due_on_the_wall_clock():
 
 
 def test_real_time_catch_up_is_limited_per_tick():
-    proto, io, _ = make(rtf=1.0)
+    proto, io, _ = make(rtf=10.0)     # a sample every ms of wall time
     proto.start(0.0)
-    proto.tick(5.0001)                # 500 samples due
+    proto.tick(0.45001)               # 450 samples due: behind, but less than RESYNC
     assert len(io.stamps) == 1 + CATCH_UP
-    proto.tick(5.0002)
+    proto.tick(0.45002)
     assert len(io.stamps) == 1 + 2 * CATCH_UP
     for _ in range(5):
-        proto.tick(5.0003)
-    assert io.stamps[-1] == 500 * T_NS
+        proto.tick(0.45003)
+    assert io.stamps[-1] == 450 * T_NS and proto.stalls == 0
+
+
+def test_real_time_stall_resynchronises_instead_of_catching_up():
+    """Issue 18, defect 4: after SIGSTOP 5 s the plant caught up at 1.2-1.8x wall speed."""
+    proto, io, _ = make(rtf=1.0)
+    proto.start(0.0)
+    proto.tick(0.0101)
+    assert io.stamps == [0, T_NS]
+    proto.tick(5.0101)                 # stalled for 5 s: the next sample now, no catch-up
+    assert io.stamps == [0, T_NS, 2 * T_NS]
+    # sample 2 was due at 0.02 s: 4.9901 s of wall time behind, not caught up
+    assert proto.stalls == 1 and abs(proto.skipped_time - 4.9901) < 1e-9
+    sample = io.published[-1][1]
+    assert sample["stalls"] == 1.0 and sample["skipped_time"] == proto.skipped_time
+    warnings = [t for lvl, t in io.logs if lvl == "warning"]
+    assert len(warnings) == 1 and "stalled: 4.990 s" in warnings[0] and "resynchronised" in warnings[0]
+    proto.tick(5.0151)
+    assert io.stamps[-1] == 2 * T_NS    # and on the wall clock from there
+    proto.tick(5.0202)
+    assert io.stamps[-1] == 3 * T_NS
+    proto.tick(5.0202 + RESYNC * 0.9)  # behind less than RESYNC: caught up as before
+    assert io.stamps[-1] == 3 * T_NS + int(RESYNC * 0.9 * 100) * T_NS and proto.stalls == 1
+    proto.tick(20.0)                   # a second stall is counted again, logged again
+    assert proto.stalls == 2 and len([1 for lvl, _ in io.logs if lvl == "warning"]) == 2
 
 
 def test_real_time_pause_has_no_catch_up():
@@ -363,7 +387,7 @@ def test_real_time_paused_at_start_up_starts_the_clock_on_resume():
 def test_real_time_duration():
     proto, io, _ = make(dict(duration=0.1), rtf=1.0)
     proto.start(0.0)
-    proto.tick(1.0)
+    proto.tick(0.45)        # every sample due (less than RESYNC behind)
     assert len(io.stamps) == 10 and proto.done
     assert io.summary.startswith("finished at t = 0.1 s: 10 samples")
 
