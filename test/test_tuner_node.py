@@ -1,6 +1,7 @@
 """The aqm_tuner node as a process, with the real controller: push, retune, refusals, re-push,
 designs in the worker (parameter reads answered during a design, superseded designs, SIGINT)."""
 
+import re
 import time
 
 import pytest
@@ -16,6 +17,7 @@ from std_srvs.srv import Trigger  # noqa: E402
 from aqm_common.interfaces import diagnostic_values  # noqa: E402
 from aqm_common.ros import latched_qos  # noqa: E402
 from aqm_tuner.design import design  # noqa: E402
+from aqm_tuner.node import service_qos  # noqa: E402
 from aqm_tuner.params import TUNER_PARAMS, controller_values, design_kwargs  # noqa: E402
 from aqm_tuner.push import design_from_result  # noqa: E402
 
@@ -189,7 +191,9 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want_slow, 10)
 
             # ~/retune: the Trigger waits for its design and push; reads are answered meanwhile
-            client = probe.node.create_client(Trigger, "/aqm_tuner/retune")
+            # one client for the 50 calls: its response queue must hold them all (rclpy's
+            # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
+            client = probe.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
             assert client.wait_for_service(timeout_sec=10)
             future = client.call_async(Trigger.Request())
             assert wait_until(lambda: results.generation() == gen + 1, 10)
@@ -259,3 +263,42 @@ def test_refused_start_up(ros_env, tmp_path, params, text):
     last = out.strip().splitlines()[-1]
     assert last.startswith("error: ") and text in last, out
     assert "Traceback" not in out, out
+
+
+def test_fifty_concurrent_retunes_are_answered_at_once_or_busy(ros_env, tmp_path):
+    """Issue 18, defect 5: 50 concurrent ~/retune calls, as the probe made them: before, 10
+    were answered within 60 s and the rest waited without a word. Now one call designs and
+    pushes, every other one is answered at once ``busy: design N in progress``; the tuner
+    answers parameter reads meanwhile and the controller gets the one design."""
+    with Probe(ros_env) as probe:
+        ctl = start_node("aqm_pid_controller", ros_env, tmp_path)
+        tuner = start_node("aqm_tuner", ros_env, tmp_path, params=SLOW)
+        try:
+            results = Results(probe)
+            assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0, START), tuner.output()
+            # one client for the 50 calls: its response queue must hold them all (rclpy's
+            # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
+            client = probe.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
+            assert client.wait_for_service(timeout_sec=START)
+            started = time.monotonic()
+            futures = [client.call_async(Trigger.Request()) for _ in range(50)]
+            assert wait_until(lambda: all(f.done() for f in futures), 120.0), \
+                sum(f.done() for f in futures)
+            answers = [f.result() for f in futures]
+            wall = time.monotonic() - started
+            ok = [a for a in answers if a.success]
+            busy = [a for a in answers if not a.success]
+            assert len(ok) >= 1, [a.message for a in answers]
+            matches = [re.fullmatch(r"busy: design (\d+) in progress", a.message) for a in busy]
+            assert all(matches), [a.message for a in busy]
+            # each busy answer names a generation a successful call designed
+            assert {int(m.group(1)) for m in matches} <= set(range(2, 2 + len(ok)))
+            # the busy calls were not designed: one generation per successful call, no more
+            assert results.generation() == 1 + len(ok)
+            assert all("Kp=" in a.message for a in ok)
+            assert probe.get_parameters("/aqm_tuner", ["N"]) == {"N": 50.0}
+            print(f"50 concurrent retunes: {len(ok)} designed, {len(busy)} busy, all answered "
+                  f"in {wall:.2f} s")
+        finally:
+            assert tuner.stop() == 0, tuner.output()
+            assert ctl.stop() == 0

@@ -15,7 +15,9 @@ restart) is :class:`aqm_tuner.push.PushBookkeeping`.
     changes; an accepted set is answered at once and designed in the worker;
   - ``~/retune`` (std_srvs/Trigger): designs for the current values, pushes
     (even with ``auto_push`` off), waits for the controller's confirmation and
-    answers with a one-line summary.
+    answers with a one-line summary; one call at a time: a call while another
+    is in progress answers at once ``success=False``, ``busy: design N in
+    progress`` (the service runs in a reentrant group, so it can).
 
 - Every design after the first warm-starts from the newest design made
   (:func:`aqm_tuner.design.design` ``previous``): for a network near the
@@ -48,12 +50,13 @@ import time
 from typing import Any, Mapping
 
 import rclpy.logging
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 
 from aqm_common.interfaces import RETUNE_SERVICE, TUNER_NODE, TUNING_RESULT_TOPIC
@@ -62,8 +65,18 @@ from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, qu
 
 from . import params as tuner_params
 from .params import DESIGN_KEYS, TUNER_PARAMS, controller_values, design_kwargs
-from .push import DESIGNED, FAILED, DesignJob, Push, PushBookkeeping, result_values
+from .push import DESIGNED, FAILED, DesignJob, Push, PushBookkeeping, busy_message, result_values
 from .report import design_summary, design_table
+
+#: requests the retune service's queue holds (rclpy's default service QoS: 10)
+RETUNE_QUEUE_DEPTH = 1000
+
+
+def service_qos() -> QoSProfile:
+    """The retune service's QoS: rclpy's service default (reliable, volatile) with a deep queue."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RETUNE_QUEUE_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
 
 #: diagnostic levels of the result message
 _OK, _WARN, _ERROR = 0, 1, 2
@@ -83,7 +96,8 @@ class TunerNode(Node):
         #: designs are not): the next design's warm start
         self._previous: dict | None = None
 
-        self._service_group = MutuallyExclusiveCallbackGroup()
+        # reentrant: a call while another waits for its design is answered at once (busy)
+        self._service_group = ReentrantCallbackGroup()
         self._io_group = ReentrantCallbackGroup()
         self.params = NodeParameters(self, TUNER_PARAMS, check=self._check, apply=self._apply)
         self.book.auto_push = self.params["auto_push"]
@@ -93,7 +107,11 @@ class TunerNode(Node):
                                                 callback_group=self._io_group)
         self._result_pub = DiagnosticPublisher(self, TUNING_RESULT_TOPIC, self.get_fully_qualified_name(),
                                                qos=latched_qos())
-        self.create_service(Trigger, RETUNE_SERVICE, self._on_retune, callback_group=self._service_group)
+        # the default service QoS keeps the last 10 requests: a burst of 50 concurrent calls lost
+        # 40 of them before any callback ran (issue 18, defect 5); a deep queue keeps every
+        # call, and each is answered (busy at once while another call's design runs)
+        self.create_service(Trigger, RETUNE_SERVICE, self._on_retune, callback_group=self._service_group,
+                            qos_profile=service_qos())
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self._watch = self.create_timer(self.params["watch_period"], quiet_on_shutdown(self, self._on_watch),
                                         callback_group=self._io_group, clock=wall)
@@ -137,11 +155,14 @@ class TunerNode(Node):
     def _request(self, values: Mapping[str, Any], why: str, force_push: bool = False) -> DesignJob:
         running = self.book.running
         job = self.book.request(values, why, force_push)
+        self._accepted(job, running)
+        return job
+
+    def _accepted(self, job: DesignJob, running: DesignJob | None) -> None:
         if running is not None:
-            self.get_logger().info(f"generation {job.generation} ({why}) supersedes the running "
+            self.get_logger().info(f"generation {job.generation} ({job.why}) supersedes the running "
                                    f"design of generation {running.generation}")
         self._publish()
-        return job
 
     # -------------------------------------------------------------- worker
     def _design_loop(self) -> None:
@@ -272,8 +293,16 @@ class TunerNode(Node):
 
     # ------------------------------------------------------------- service
     def _on_retune(self, request, response):
-        job = self._request(self.params.values, "retune service", force_push=True)
-        outcome = self.book.wait_settled(job.generation, self.params["push_timeout"])
+        running = self.book.running
+        job, generation = self.book.begin_retune(self.params.values)
+        if job is None:
+            response.success, response.message = False, busy_message(generation)
+            return response
+        self._accepted(job, running)
+        try:
+            outcome = self.book.wait_settled(job.generation, self.params["push_timeout"])
+        finally:
+            self.book.end_retune(job.generation)
         summary = design_summary(outcome.design) if outcome.design is not None else ""
         response.success = outcome.success
         if outcome.success:

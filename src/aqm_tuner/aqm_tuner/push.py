@@ -29,6 +29,15 @@ Pushes
     within the push timeout counts as failed (:meth:`expire_push`); its late
     answer is ignored.
 
+The retune service, one call at a time (issue 18, defect 5)
+    :meth:`begin_retune` accepts a ``~/retune`` request only while no other one
+    is in progress (from its acceptance until the node's :meth:`end_retune`,
+    after it answered); otherwise it returns the generation in progress and the
+    service answers at once ``busy: design N in progress``.  Before, 50
+    concurrent calls queued behind one another: 10 were answered within 60 s,
+    the rest waited without a word.  Parameter changes are never busy: they
+    supersede a running design as before.
+
 What the latched result says (:meth:`status`, :func:`result_values`)
     ``generation`` (the newest accepted request), its ``state`` (``designing``,
     ``designed`` or ``failed``), its design (``None`` unless designed),
@@ -48,7 +57,7 @@ from typing import Any, Callable, Mapping
 from aqm_common.jsonutil import dumps, from_json
 
 __all__ = ["DESIGNING", "DESIGNED", "FAILED", "DesignJob", "Push", "Status", "Outcome",
-           "PushBookkeeping", "result_values", "design_from_result"]
+           "PushBookkeeping", "result_values", "design_from_result", "busy_message"]
 
 DESIGNING, DESIGNED, FAILED = "designing", "designed", "failed"
 
@@ -135,6 +144,7 @@ class PushBookkeeping:
         self._pending: DesignJob | None = None
         self._running: DesignJob | None = None
         self._force_from: int | None = None        # a retune service request waiting for its push
+        self._retune: int | None = None            # the retune service request in progress
         self._wanted = False
         self._in_flight: Push | None = None
         self._pushes = 0                           # pushes started (read tokens)
@@ -159,6 +169,22 @@ class PushBookkeeping:
                 self._force_from = job.generation
             self._cond.notify_all()
             return job
+
+    def begin_retune(self, values: Mapping[str, Any], why: str = "retune service") -> tuple[DesignJob | None, int]:
+        """A ``~/retune`` request: ``(job, job.generation)``, or ``(None, g)`` while the retune
+        service's request of generation ``g`` is still in progress (busy: nothing changes)."""
+        with self._cond:
+            if self._retune is not None and not self._closed:
+                return None, self._retune
+            job = self.request(values, why, force_push=True)
+            self._retune = job.generation
+            return job, job.generation
+
+    def end_retune(self, generation: int) -> None:
+        """The retune service answered the request of ``generation``: the next may begin."""
+        with self._cond:
+            if self._retune == generation:
+                self._retune = None
 
     def take_job(self, timeout: float | None = None) -> DesignJob | None:
         """For the design worker: block until a job waits; None when closed (or on timeout)."""
@@ -352,6 +378,11 @@ class PushBookkeeping:
             self._force_from = None
         for g in [g for g in self._settled if g < generation - _KEEP_SETTLED]:
             del self._settled[g]
+
+
+def busy_message(generation: int) -> str:
+    """The retune service's answer while another call's design is in progress."""
+    return f"busy: design {generation} in progress"
 
 
 # ------------------------------------------------------------ the result message

@@ -7,8 +7,8 @@ import threading
 import pytest
 
 from aqm_common.jsonutil import dumps
-from aqm_tuner.push import (DESIGNED, DESIGNING, FAILED, PushBookkeeping, design_from_result,
-                            result_values)
+from aqm_tuner.push import (DESIGNED, DESIGNING, FAILED, PushBookkeeping, busy_message,
+                            design_from_result, result_values)
 
 VALUES = {"N": 50.0, "C": 300.0}
 T1 = {"kp": 1.0, "ki": 2.0, "kd": 3.0}
@@ -308,3 +308,24 @@ def test_result_message_carries_the_design_as_one_json_value(design):
     book.push_done(book.start_push(True), True)
     v = result_values(book.status())
     assert v["pushed"] == 1.0 and v["push_error"] == "" and v["design_error"] == ""
+
+
+def test_the_retune_service_is_busy_while_a_call_is_in_progress():
+    """Issue 18, defect 5: 50 concurrent ~/retune calls queued with no answer; now one call at a
+    time, the others answered at once with busy (nothing designed for them)."""
+    book = PushBookkeeping()
+    job, g = book.begin_retune(VALUES)
+    assert job is not None and g == job.generation == 1
+    for _ in range(49):
+        assert book.begin_retune(VALUES) == (None, 1)
+    assert book.status().generation == 1            # no request accepted for the busy calls
+    assert busy_message(1) == "busy: design 1 in progress"
+    # a parameter change is never busy: it supersedes as before
+    newer = book.request(VALUES, "parameter change N=40.0")
+    assert newer.generation == 2 and book.begin_retune(VALUES) == (None, 1)
+    book.end_retune(2)                              # not the call in progress: nothing changes
+    assert book.begin_retune(VALUES) == (None, 1)
+    book.end_retune(1)
+    job, g = book.begin_retune(VALUES)
+    assert g == job.generation == 3
+    assert job is book.take_job(0)
