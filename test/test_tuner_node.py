@@ -302,3 +302,49 @@ def test_fifty_concurrent_retunes_are_answered_at_once_or_busy(ros_env, tmp_path
         finally:
             assert tuner.stop() == 0, tuner.output()
             assert ctl.stop() == 0
+
+
+def test_a_restarted_tuner_adopts_the_network_retuned_at_run_time(ros_env, tmp_path):
+    """Issue 18, defect 3: a restarted tuner re-designed for its params-file network and pushed
+    over the network set at run time. Now the controller carries the network its gains were
+    designed for (``design_network``) and a starting tuner adopts it, says so, and the
+    controller's gains are never set back to the params file's design."""
+    from rcl_interfaces.msg import ParameterEvent
+
+    with Probe(ros_env) as probe:
+        probe.subscribe("/parameter_events", ParameterEvent)
+        ctl = start_node("aqm_pid_controller", ros_env, tmp_path)
+        tuner = start_node("aqm_tuner", ros_env, tmp_path)
+        try:
+            designs = Designs()
+            want50 = designs.expected()
+            assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want50, START)
+            assert probe.get_parameters("/aqm_pid_controller", ["design_network"]) == \
+                {"design_network": [50.0, 300.0, 0.2, 100.0]}
+            assert probe.set_parameters("/aqm_tuner", {"N": 40.0})[0].successful
+            want40 = designs.expected(N=40.0)
+            assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want40, 10)
+            tuner.proc.kill()                       # a crash; its supervisor restarts it
+            tuner.wait(10)
+            n_events = len(probe.snapshot("/parameter_events"))
+            tuner = start_node("aqm_tuner", ros_env, tmp_path)
+            assert wait_until(lambda: "adopting that network" in tuner.output(), START), tuner.output()
+            assert wait_until(lambda: probe.get_parameters("/aqm_tuner", ["N"]) == {"N": 40.0}, 10)
+            results = Results(probe)
+            assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0
+                              and results.generation() == 2, START), tuner.output()
+            # the restarted tuner designed for N = 40 (cold: no warm start after a restart)
+            cold40 = controller_values(design(**design_kwargs({**DEFAULTS, "N": 40.0})).to_dict(),
+                                       {**DEFAULTS, "N": 40.0})
+            got = probe.get_parameters("/aqm_pid_controller", PUSHED)
+            assert got == cold40
+            for k in ("kp", "ki", "kd"):
+                assert got[k] == pytest.approx(want40[k], rel=1e-6)
+            # and the controller never ran the params file's (N = 50) gains again
+            kps = [p.value.double_value for e in probe.snapshot("/parameter_events")[n_events:]
+                   if e.node == "/aqm_pid_controller" for p in e.changed_parameters if p.name == "kp"]
+            assert want50["kp"] not in kps, kps
+            assert "N=40.0" in tuner.output()
+        finally:
+            assert tuner.stop() == 0, tuner.output()
+            assert ctl.stop() == 0

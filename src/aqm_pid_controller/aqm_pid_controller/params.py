@@ -93,6 +93,10 @@ SPECS = [
               "resolved in the controller's namespace); a controller that starts while a loop "
               "runs takes over from the p in force there, bumplessly ('': start from zero "
               "state)", read_only=True),
+    ParamSpec("design_network", [0.0, 0.0, 0.0, 0.0], "the network the gains were designed for, "
+              "[N, C, Tp, q0] (flows, packets/s, s, packets): the tuner sets it with the gains, and a "
+              "restarted tuner adopts it instead of overwriting a run-time retune (all 0: not "
+              "set by a tuner)", min=0.0, max=1e12, min_length=4, max_length=4),
     ParamSpec("state_decimation", 1, "publish ~/state after every n-th answer (1: every "
               "sample, recorded in full)", min=1, max=1_000_000),
     # --- Hollot et al.'s discrete PI ------------------------------------------------

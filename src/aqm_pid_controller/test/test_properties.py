@@ -61,7 +61,10 @@ def value_of(spec):
         return st.integers(int(spec.min), int(spec.max))
     lo = -1e12 if spec.min is None else spec.min
     hi = 1e12 if spec.max is None else spec.max
-    return st.floats(lo, hi, exclude_min=spec.min_exclusive, exclude_max=spec.max_exclusive)
+    number = st.floats(lo, hi, exclude_min=spec.min_exclusive, exclude_max=spec.max_exclusive)
+    if spec.kind == "float_array":
+        return st.lists(number, min_size=spec.min_length, max_size=spec.max_length or 8)
+    return number
 
 
 @st.composite

@@ -65,7 +65,8 @@ from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, qu
 
 from . import params as tuner_params
 from .params import DESIGN_KEYS, TUNER_PARAMS, controller_values, design_kwargs
-from .push import DESIGNED, FAILED, DesignJob, Push, PushBookkeeping, busy_message, result_values
+from .push import (DESIGNED, FAILED, NETWORK_KEYS, DesignJob, Push, PushBookkeeping, adopted_network,
+                   busy_message, design_network, result_values)
 from .report import design_summary, design_table
 
 #: requests the retune service's queue holds (rclpy's default service QoS: 10)
@@ -90,8 +91,10 @@ class TunerNode(Node):
         self._publish_lock = threading.Lock()   # one result message at a time, always the newest state
         self._controller_seen = False
         self._missing_logged = False
+        self._reading_network = False   # the controller's design_network is being read
+        self._adopting = False          # the parameter change adopts the controller's network
         self._started = time.monotonic()
-        self.book = PushBookkeeping()
+        self.book = PushBookkeeping(startup_check=True)
         #: the newest design accepted (``DesignResult.to_dict()``; superseded and failed
         #: designs are not): the next design's warm start
         self._previous: dict | None = None
@@ -149,7 +152,8 @@ class TunerNode(Node):
             self._watch.timer_period_ns = int(changed["watch_period"] * 1e9)
             self._watch.reset()
         if any(k in DESIGN_KEYS for k in changed):
-            self._request(self.params.values, "parameter change " + ", ".join(
+            what = "adopted from the controller" if self._adopting else "parameter change"
+            self._request(self.params.values, what + " " + ", ".join(
                 f"{k}={v!r}" for k, v in changed.items()))
 
     def _request(self, values: Mapping[str, Any], why: str, force_push: bool = False) -> DesignJob:
@@ -175,7 +179,8 @@ class TunerNode(Node):
                 return
             try:
                 result = design(**design_kwargs(job.values), previous=self._previous).to_dict()
-                target = controller_values(result, job.values)
+                target = {**controller_values(result, job.values),
+                          "design_network": design_network(job.values)}
             except Exception as exc:  # noqa: BLE001 - any failure is reported, none kills the worker
                 reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
                 if self._closing:
@@ -221,7 +226,8 @@ class TunerNode(Node):
         except Exception as exc:  # the controller went away mid-call
             reason = f"{type(exc).__name__}: {exc}"
         again = self.book.push_done(push, ok, reason)
-        gains = ", ".join(f"{k}={v:.6g}" for k, v in push.target.items())
+        gains = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v!r}"
+                          for k, v in push.target.items())
         if ok:
             self.get_logger().info(f"pushed generation {push.generation} to "
                                    f"{self._controller_name()}: {gains}")
@@ -249,6 +255,12 @@ class TunerNode(Node):
         if not self._controller_seen:
             self._controller_seen = True
             self.get_logger().info(f"controller {self._controller_name()} is available")
+        if self.book.startup_check_pending:
+            if not self._reading_network:
+                self._reading_network = True
+                self._controller.get_parameters(
+                    ["design_network"], callback=quiet_on_shutdown(self, self._on_design_network))
+            return
         expired = self.book.expire_push(self.params["push_timeout"])
         if expired is not None:
             self.get_logger().error(f"push of generation {expired.generation} to "
@@ -260,6 +272,39 @@ class TunerNode(Node):
         if token is not None:
             self._controller.get_parameters(
                 token[1], callback=quiet_on_shutdown(self, lambda f: self._on_controller_params(f, token)))
+
+    def _on_design_network(self, future) -> None:
+        """Before the first push: adopt the network the controller's gains were designed for
+        when it is not the tuner's own (a retune at run time, before this tuner started)."""
+        self._reading_network = False
+        try:
+            value = parameter_value_to_python(future.result().values[0])
+        except Exception:  # the controller went away mid-call: the next watch reads again
+            return
+        own = self.params.values
+        adopt = adopted_network(value, own)
+        if adopt is None:
+            self.book.startup_checked(adopt=False)
+            self._try_push()
+            return
+        theirs = ", ".join(f"{k}={v!r}" for k, v in adopt.items())
+        mine = ", ".join(f"{k}={own[k]!r}" for k in NETWORK_KEYS)
+        self.get_logger().warning(
+            f"the controller's gains were designed for {theirs} (a retune at run time), not for "
+            f"this tuner's start-up values {mine}: adopting that network instead of overwriting "
+            f"its gains (set N, C, Tp, q0 to override)")
+        self.book.startup_checked(adopt=True)
+        self._adopting = True
+        try:
+            result = self.set_parameters_atomically([Parameter(k, value=v) for k, v in adopt.items()])
+        finally:
+            self._adopting = False
+        if not result.successful:
+            reason = result.reason
+            self.get_logger().error(f"cannot adopt the controller's network ({reason}): pushing "
+                                    f"the design for {mine}")
+            self.book.cancel_adoption()
+            self._try_push()
 
     def _on_controller_params(self, future, token) -> None:
         try:

@@ -38,6 +38,16 @@ The retune service, one call at a time (issue 18, defect 5)
     the rest waited without a word.  Parameter changes are never busy: they
     supersede a running design as before.
 
+A restarted tuner and newer gains (issue 18, defect 3)
+    The controller carries the network its gains were designed for
+    (``design_network`` = [N, C, Tp, q0], pushed with the gains).  Before its
+    first push a starting tuner reads it (:func:`adopted_network`): when it holds
+    a network other than the tuner's own start-up values (a retune at run time,
+    by a tuner that has since been restarted), the tuner adopts it: its own N, C,
+    Tp, q0 become the controller's, it says so, and it designs and pushes for
+    that network; nothing designed before the adoption is pushed
+    (:meth:`startup_checked`).  Until the check is done nothing is pushed.
+
 What the latched result says (:meth:`status`, :func:`result_values`)
     ``generation`` (the newest accepted request), its ``state`` (``designing``,
     ``designed`` or ``failed``), its design (``None`` unless designed),
@@ -57,7 +67,8 @@ from typing import Any, Callable, Mapping
 from aqm_common.jsonutil import dumps, from_json
 
 __all__ = ["DESIGNING", "DESIGNED", "FAILED", "DesignJob", "Push", "Status", "Outcome",
-           "PushBookkeeping", "result_values", "design_from_result", "busy_message"]
+           "PushBookkeeping", "result_values", "design_from_result", "busy_message", "NETWORK_KEYS",
+           "design_network", "adopted_network"]
 
 DESIGNING, DESIGNED, FAILED = "designing", "designed", "failed"
 
@@ -126,9 +137,12 @@ class PushBookkeeping:
 
     ``auto_push``: push every design and re-push on drift (the node keeps it equal
     to its parameter).  ``clock``: monotonic seconds (injectable for tests).
+    ``startup_check``: push nothing until :meth:`startup_checked` (the node: until
+    the controller's ``design_network`` was read).
     """
 
-    def __init__(self, auto_push: bool = True, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, auto_push: bool = True, clock: Callable[[], float] = time.monotonic,
+                 startup_check: bool = False) -> None:
         self._cond = threading.Condition()
         self._clock = clock
         self.auto_push = auto_push
@@ -145,6 +159,9 @@ class PushBookkeeping:
         self._running: DesignJob | None = None
         self._force_from: int | None = None        # a retune service request waiting for its push
         self._retune: int | None = None            # the retune service request in progress
+        #: no push before the controller's design network was read (:meth:`startup_checked`)
+        self._startup_check = startup_check
+        self._min_push_generation = 0              # designs of older generations are not pushed
         self._wanted = False
         self._in_flight: Push | None = None
         self._pushes = 0                           # pushes started (read tokens)
@@ -243,11 +260,39 @@ class PushBookkeeping:
         return self.auto_push or (self._force_from is not None
                                   and self._force_from <= self._target_generation)
 
+    @property
+    def startup_check_pending(self) -> bool:
+        """The controller's design network has not been read yet (nothing is pushed until then)."""
+        with self._cond:
+            return self._startup_check
+
+    def startup_checked(self, adopt: bool) -> None:
+        """The controller's design network was read; ``adopt``: the tuner adopts it.
+
+        With ``adopt`` nothing designed so far is pushed: the next request (the
+        adopted network, which the node sets on itself next) is.
+        """
+        with self._cond:
+            self._startup_check = False
+            if adopt:
+                self._min_push_generation = self._generation + 1
+                self._wanted = False
+            self._cond.notify_all()
+
+    def cancel_adoption(self) -> None:
+        """The adopted network was refused: push the tuner's own design after all."""
+        with self._cond:
+            self._min_push_generation = 0
+            self._wanted = self._target is not None and self._push_allowed()
+
+    def _pushable(self) -> bool:
+        return not self._startup_check and self._target_generation >= self._min_push_generation
+
     def start_push(self, ready: bool) -> Push | None:
         """The push to send now, if one is wanted and possible (``ready``: the controller is there)."""
         with self._cond:
             if (self._closed or not ready or not self._wanted or self._target is None
-                    or self._in_flight is not None):
+                    or self._in_flight is not None or not self._pushable()):
                 return None
             self._wanted = False
             self._pushes += 1
@@ -298,7 +343,8 @@ class PushBookkeeping:
         None when there is nothing to compare (no target, ``auto_push`` off, a push in flight).
         """
         with self._cond:
-            if not self.auto_push or self._target is None or self._in_flight is not None:
+            if (not self.auto_push or self._target is None or self._in_flight is not None
+                    or not self._pushable()):
                 return None
             return self._pushes, list(self._target)
 
@@ -378,6 +424,32 @@ class PushBookkeeping:
             self._force_from = None
         for g in [g for g in self._settled if g < generation - _KEEP_SETTLED]:
             del self._settled[g]
+
+
+#: the tuner's values the controller's ``design_network`` holds, in order
+NETWORK_KEYS = ("N", "C", "Tp", "q0")
+
+
+def design_network(values: Mapping[str, Any]) -> list[float]:
+    """The ``design_network`` pushed with a design of the tuner's ``values``: [N, C, Tp, q0]."""
+    return [float(values[k]) for k in NETWORK_KEYS]
+
+
+def adopted_network(controller: Any, own: Mapping[str, Any]) -> dict[str, float] | None:
+    """The network a starting tuner adopts from the controller's ``design_network``, or None.
+
+    None when the controller holds none (not 4 finite numbers, or all 0: not set by a
+    tuner) or the same network as the tuner's own values ``own``.
+    """
+    try:
+        net = [float(x) for x in controller]
+    except (TypeError, ValueError):
+        return None
+    if len(net) != len(NETWORK_KEYS) or not all(x == x and abs(x) != float("inf") for x in net):
+        return None
+    if all(x == 0.0 for x in net) or net == design_network(own):
+        return None
+    return dict(zip(NETWORK_KEYS, net))
 
 
 def busy_message(generation: int) -> str:

@@ -329,3 +329,40 @@ def test_the_retune_service_is_busy_while_a_call_is_in_progress():
     job, g = book.begin_retune(VALUES)
     assert g == job.generation == 3
     assert job is book.take_job(0)
+
+
+def test_a_starting_tuner_pushes_nothing_before_it_read_the_controllers_network():
+    """Issue 18, defect 3: a restarted tuner re-designed for its params file and pushed over
+    the network set at run time."""
+    from aqm_tuner.push import adopted_network, design_network
+
+    own = {"N": 50.0, "C": 300.0, "Tp": 0.2, "q0": 100.0}
+    assert design_network(own) == [50.0, 300.0, 0.2, 100.0]
+    # the controller holds no design network (fresh, hand-set, an older controller) or ours
+    for value in ([0.0, 0.0, 0.0, 0.0], None, [], [1.0, 2.0], "x", [50.0, 300.0, 0.2, 100.0],
+                  [math.nan, 300.0, 0.2, 100.0]):
+        assert adopted_network(value, own) is None, value
+    assert adopted_network([40.0, 250.0, 0.3, 100.0], own) == {"N": 40.0, "C": 250.0, "Tp": 0.3,
+                                                              "q0": 100.0}
+    book = PushBookkeeping(startup_check=True)
+    job = designed(book, "start-up")
+    assert book.startup_check_pending and book.start_push(True) is None
+    assert book.read_token() is None                  # no drift re-push either
+    # adopting: the start-up design is never pushed, the adopted network's design is
+    book.startup_checked(adopt=True)
+    assert not book.startup_check_pending and book.start_push(True) is None
+    adopted = book.request({"N": 40.0}, "adopted from the controller N=40.0")
+    assert book.take_job(0) is adopted and book.designed(adopted, D2, T2)
+    push = book.start_push(True)
+    assert push.generation == adopted.generation == job.generation + 1 and push.target == T2
+    # not adopting: the start-up design is pushed once the check is done
+    book = PushBookkeeping(startup_check=True)
+    designed(book, "start-up")
+    book.startup_checked(adopt=False)
+    assert book.start_push(True).target == T1
+    # an adoption the tuner refuses falls back to its own design
+    book = PushBookkeeping(startup_check=True)
+    designed(book, "start-up")
+    book.startup_checked(adopt=True)
+    book.cancel_adoption()
+    assert book.start_push(True).target == T1
