@@ -89,6 +89,9 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     p.add_argument("--out", metavar="DIR", help="output directory (default: results/<verb>-<time>)")
     p.add_argument("--no-plot", action="store_true", help="do not write plots")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    p.add_argument("--transient", metavar="S",
+                   help="steady-state metrics over t >= S (default: from the 2 %% settling time, or "
+                        "from half the run when the loop settles only in its last quarter or never)")
     p.add_argument("--retune-at", metavar="T",
                    help="at simulated time T, retune the tuner for --N/--C/--Tp (over ROS: a "
                         "SetParameters call; in lockstep the plant waits at T for the new gains)")
@@ -170,6 +173,19 @@ def _retunes(args, config) -> list[tuple[float, dict[str, float]]]:
     return [(at, values)]
 
 
+def _transient(args, config) -> float | None:
+    """``--transient S``: a number in [0, duration) [s], or None (the settling-time rule)."""
+    if args.transient is None:
+        return None
+    value = float(_number("--transient", args.transient))
+    duration = float(config.plant["duration"])
+    if not (math.isfinite(value) and 0 <= value < duration - config.plant["sample_period"]):
+        raise ParameterError(f"--transient = {shown(args.transient)} s is out of range: must be in "
+                             f"[0, {duration - config.plant['sample_period']:g}) s, so that the window "
+                             f"holds two samples of the run (duration = {duration:g} s)")
+    return value
+
+
 def _domain_id(args) -> int:
     """``--domain-id`` (an integer in the range :func:`aqm_common.rosenv.ros_environment`
     accepts), else the project's one rule (:func:`aqm_common.rosenv.choose_domain_id`:
@@ -201,13 +217,30 @@ def _load(args, verb: str):
     name = args.config
     if name is None:
         name = SCENARIO_CASES.get(args.scenario or "", DEFAULT_CONFIG)
-    config = load_stack_config(find_config(name), _overrides(args))
+    overrides = _overrides(args)
+    if args.duration is not None:
+        # a numeric --duration is judged by the loop's range, not the plant node's [0, 1e9]
+        # with its "0 = run until stopped", which these verbs refuse themselves (issue 18)
+        try:
+            value = parse_value_text(args.duration)
+        except ParameterError:
+            value = None
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            flag = f"--duration {shown(args.duration)}"
+            plant = load_stack_config(find_config(name), [o for o in overrides if o[0] != flag]).plant
+            try:
+                check_loop_duration({**plant, "duration": float(value)}, verb)
+            except ParameterError as exc:
+                raise ParameterError(f"{exc} ({flag})") from None
+    config = load_stack_config(find_config(name), overrides)
     try:
         check_loop_duration(config.plant, verb)
     except ParameterError as exc:
         raise ParameterError(f"{exc} ({'--duration ' + shown(args.duration) if args.duration else config.path})") \
             from None
-    return config, _retunes(args, config)
+    retunes = _retunes(args, config)
+    _transient(args, config)
+    return config, retunes
 
 
 def _out_dir(args, verb: str) -> Path:
@@ -247,7 +280,7 @@ def _q_ref(trace, config, tuned: bool) -> float:
     return float(config.controller["q_ref"])
 
 
-def _metrics(trace, q_ref: float) -> dict[str, float]:
+def _metrics(trace, q_ref: float, transient: float | None = None) -> dict[str, float]:
     from .metrics import loop_metrics
 
     mark_rate = None
@@ -255,7 +288,17 @@ def _metrics(trace, q_ref: float) -> dict[str, float]:
         mark_rate = trace["p_applied"] * trace["arrival_rate"]
     return loop_metrics(trace["t"], trace["q"], q_ref, p=trace["p"],
                         utilisation=trace["utilisation"] if "utilisation" in trace else None,
-                        mark_rate=mark_rate, drops=trace["drops"] if "drops" in trace else None)
+                        mark_rate=mark_rate, drops=trace["drops"] if "drops" in trace else None,
+                        transient_end=transient)
+
+
+def _window(metrics: dict, transient: float | None) -> tuple:
+    """The extra row that says which steady-state window the metrics used."""
+    from .metrics import window_rule
+
+    rule = window_rule(metrics, transient)
+    return ("window", {"from": metrics["transient_end"], "samples": int(metrics["window_samples"]),
+                       "rule": rule.rsplit(", ", 1)[-1]}, rule)
 
 
 def _designs(trace) -> list[dict[str, Any]]:
@@ -322,10 +365,13 @@ def _report(config, q_ref: float, designs: list, metrics: dict, extra_rows: list
             print(f"\n== design {i + 1} (retune; seen at t = {d['seen_at']:g} s, "
                   + (f"gains live from t = {live:g} s)" if math.isfinite(live) else "its gains never went live)"))
         print(design_table(d["design"]))
-    print(f"\n== closed loop (q_ref = {q_ref:g} packets; after the transient: "
-          f"t >= {fmt(metrics['transient_end'])} s)")
+    window = next((text for name, _, text in extra_rows if name == "window"), None)
+    print(f"\n== closed loop (q_ref = {q_ref:g} packets; steady state over "
+          + (window if window else f"t >= {fmt(metrics['transient_end'])} s") + ")")
     print(table(metrics_rows(metrics), header=("metric", "value", "unit")))
     for name, value, text in extra_rows:
+        if name == "window":
+            continue
         if name == "paper_comparison":
             print(f"\n== {text}")
             print(table([(r["controller"], r["Kp"], r["Ki"], r["Kd"], r["psi"], r["settling_time"],
@@ -378,7 +424,8 @@ def _simulate(args) -> int:
         print("\n".join(_header(config, "simulate")))
     res = simulate(config, tune=not args.no_tune, retunes=retunes)
     q_ref = _q_ref(res.trace, config, tuned=not args.no_tune)
-    metrics = _metrics(res.trace, q_ref)
+    transient = _transient(args, config)
+    metrics = _metrics(res.trace, q_ref, transient)
     designs = _designs(res.trace)
     outputs = {}
     if out is not None:
@@ -386,7 +433,8 @@ def _simulate(args) -> int:
                                            title=f"aqm simulate: {config.path.name}",
                                            events=_marks(res.events))):
             outputs["plot" if i == 0 else "network"] = path
-    extra = [("wall_seconds", res.seconds, f"simulated {len(res.trace)} samples in {res.seconds:.2f} s wall")]
+    extra = [_window(metrics, transient),
+             ("wall_seconds", res.seconds, f"simulated {len(res.trace)} samples in {res.seconds:.2f} s wall")]
     extra += _event_rows(res.events, designs)
     extra += _paper_rows(config, res.design)
     _report(config, q_ref, designs, metrics, extra, outputs, args.json, [_event_json(e) for e in res.events])
@@ -406,8 +454,11 @@ def _run(args) -> int:
     domain = _domain_id(args)
     out = _make_out_dir(_out_dir(args, "run").resolve())
     if not args.share_network:
-        # a private loopback-only network namespace, so discovery never leaves the machine
-        reexec_in_private_netns([sys.executable, "-m", "aqm_bringup.cli", *args.argv])
+        # a private loopback-only network namespace, so discovery never leaves the machine;
+        # the run there writes into the directory made here (issue 18: without --out the
+        # re-executed run chose a new results/run-<time> and left this one empty)
+        argv = list(args.argv) if args.out else [*args.argv, "--out", str(out)]
+        reexec_in_private_netns([sys.executable, "-m", "aqm_bringup.cli", *argv])
     return _start_run(args, config, retunes, domain, out)
 
 
@@ -452,10 +503,11 @@ def _after_run(args, config, outcome, out: Path, events, retunes) -> int:
         print(f"error: the recording {outcome.mcap} holds {len(trace)} queue samples", file=sys.stderr)
         return 1
     q_ref = _q_ref(trace, config, tuned=True)
-    metrics = _metrics(trace, q_ref)
+    transient = _transient(args, config)
+    metrics = _metrics(trace, q_ref, transient)
     designs = _designs(trace)
     design = designs[0]["design"] if designs else None
-    extra = []
+    extra = [_window(metrics, transient)]
     sample_period = config.plant["sample_period"]
     expected = int(round(config.plant["duration"] / sample_period))
     extra.append(("samples_recorded", len(trace),
@@ -484,7 +536,7 @@ def _after_run(args, config, outcome, out: Path, events, retunes) -> int:
     ev_json = [_event_json(ev) for ev in events]
     with open(out / "summary.json", "w") as fh:
         fh.write(dumps({"design": design, "designs": designs, "q_ref": q_ref, "metrics": metrics,
-                        "events": ev_json, "counts": outcome.counts}, indent=1))
+                        "window": extra[0][1], "events": ev_json, "counts": outcome.counts}, indent=1))
     outputs["summary"] = out / "summary.json"
     _report(config, q_ref, designs, metrics, extra, outputs, args.json, ev_json)
     return 0

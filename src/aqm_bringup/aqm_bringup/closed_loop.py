@@ -49,10 +49,9 @@ def check_loop_duration(plant: Mapping[str, Any], verb: str = "simulate") -> int
     if duration == 0:
         raise ParameterError(f"duration = 0 (the plant's 'run until stopped') is not a run: {allowed}; "
                              "give --duration S")
-    samples = math.ceil(duration / period - 1e-9)
-    if not lo <= duration <= hi:
+    if not lo <= duration <= hi:      # NaN too
         raise ParameterError(f"duration = {duration!r} s is out of range: {allowed}")
-    return samples
+    return math.ceil(duration / period - 1e-9)
 
 
 @dataclass

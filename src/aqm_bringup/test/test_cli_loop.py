@@ -77,9 +77,10 @@ def files(tmp_path):
 REFUSED = [
     (["--duration", "0"], "duration = 0 (the plant's 'run until stopped') is not a run"),
     (["--duration", "0.001"], "duration = 0.001 s is out of range: must be in [0.02, 10000] s"),
-    (["--duration", "1e12"], "duration = 1000000000000.0 is out of range"),   # the plant's own bound
-    (["--duration", "-1"], "duration = -1.0 is out of range: must be in [0, 1e+09]"),
-    (["--duration", "nan"], "duration = nan is not finite"),
+    # the loop's range, not the plant node's [0, 1e9] ("0 = run until stopped"), issue 18
+    (["--duration", "1e12"], "duration = 1000000000000.0 s is out of range: must be in [0.02, 10000] s"),
+    (["--duration", "-1"], "duration = -1.0 s is out of range: must be in [0.02, 10000] s"),
+    (["--duration", "nan"], "duration = nan s is out of range: must be in [0.02, 10000] s"),
     (["--duration", "abc"], "duration = 'abc' has the wrong type"),
     (["--duration", "1e999"], "duration = '1e999' has the wrong type"),   # out of double range: a string
     (["--config", "{d}/binary.yaml"], "is a binary file"),
@@ -315,3 +316,30 @@ def test_property_run_starts_or_refuses_without_starting(no_start, tmp_path, fla
     else:
         config = no_start.started[-1][0]
         assert 2 <= config.plant["duration"] / config.plant["sample_period"] <= 1e6 + 1e-6
+
+
+def test_the_report_says_which_steady_state_window_it_used(tmp_path):
+    """Issue 18, defect 9: the summary names the window and its number of samples."""
+    rc, out, err = aqm(["simulate", "--duration", "20", "--no-plot", "--transient", "12"])
+    assert rc == 0, err
+    assert "steady state over t >= 12 s, 800 samples, fixed by --transient 12" in out
+    rc, out, err = aqm(["simulate", "--duration", "20", "--no-plot", "--json"])
+    doc = strict_loads(out)
+    w = doc["window"]
+    assert w["samples"] == doc["metrics"]["window_samples"] and w["from"] == doc["metrics"]["transient_end"]
+    assert w["rule"] in ("from the 2 % settling time",
+                         "from half the run: no 2 % settling before the last quarter of the run")
+    for bad in ("-1", "20", "nan", "x"):
+        _refused(*aqm(["simulate", "--duration", "20", "--no-plot", "--transient", bad]), "--transient")
+
+
+def test_run_without_out_writes_into_the_directory_it_made(tmp_path, no_start, monkeypatch):
+    """Issue 18: the directory made before the network-namespace re-exec was left empty (the
+    re-executed run chose a new results/run-<time>); now the re-exec is told to use it."""
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = aqm(["run", "--duration", "1"])
+    assert rc == 0, err
+    made = [p for p in (tmp_path / "results").iterdir()]
+    assert len(made) == 1 and made[0].name.startswith("run-")
+    argv = no_start.reexec[0]
+    assert argv[-2:] == ["--out", str(made[0].resolve())]

@@ -54,3 +54,32 @@ def test_bad_input():
         loop_metrics([0.0, 1.0], [1.0], 1.0)
     with pytest.raises(ValueError, match="increasing"):
         loop_metrics([0.0, 0.0, 1.0], [1.0, 2.0, 3.0], 1.0)
+
+
+def test_a_settling_in_the_last_quarter_counts_as_none():
+    """Issue 18, defect 9: a noisy loop that sat in the 2 % band for its last samples 'settled'
+    at t = 99.7 s of 100, and the percentiles were taken over a handful of samples."""
+    from aqm_bringup.metrics import window_rule
+
+    t = np.arange(10_000) * 0.01
+    rng = np.random.default_rng(3)
+    q = 100.0 + 10.0 * rng.standard_normal(t.size)
+    q[0] = 0.0
+    q[-25:] = 100.5                       # in the band for the last 25 samples only
+    m = loop_metrics(t, q, 100.0)
+    assert math.isnan(m["settling_time"])
+    assert m["transient_end"] == pytest.approx(49.995) and m["window_samples"] == 5000.0
+    # the percentiles of the noise, not of the last 25 samples
+    assert m["q_p95"] - m["q_p5"] > 25.0
+    assert window_rule(m) == ("t >= 49.995 s, 5000 samples, from half the run: no 2 % settling "
+                              "before the last quarter of the run")
+    # a settling before the last quarter still opens the window
+    q2 = np.where(t < 30.0, 100.0 + 10.0 * np.sin(t), 100.2)
+    q2[0] = 0.0
+    m2 = loop_metrics(t, q2, 100.0)
+    assert 29.0 < m2["settling_time"] <= 30.0 and m2["transient_end"] == m2["settling_time"]
+    assert window_rule(m2).endswith("from the 2 % settling time")
+    # a fixed window (aqm simulate/run --transient S)
+    m3 = loop_metrics(t, q, 100.0, transient_end=80.0)
+    assert m3["transient_end"] == 80.0 and m3["window_samples"] == 2000.0
+    assert window_rule(m3, 80.0).endswith("fixed by --transient 80")
