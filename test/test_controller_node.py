@@ -206,10 +206,12 @@ def test_refused_sets_keep_the_old_gains(ros_env, tmp_path):
     with controller(ros_env, tmp_path, params) as (probe, loop, node):
         loop.exchange(samples[:20], node)
         refused = [
-            # closed ranges are in the parameter descriptors, and rclpy checks them first
-            ({"kp": math.nan}, "Parameter kp out of range Min: -1000.0, Max: 1000.0, value: nan"),
-            ({"kd": 1e308}, "Parameter kd out of range Min: -1000.0, Max: 1000.0"),
-            ({"kp": 0.01, "ki": -1.0}, "Parameter ki out of range Min: 0.0, Max: 1000.0, value: -1.0"),
+            # closed ranges are in the parameter descriptors too, but the refusal is the node's
+            # own wording, not rclpy's generic one (issue 18)
+            ({"kp": math.nan}, "kp = nan is not finite: must be in [-1000, 1000]"),
+            ({"kd": 1e308}, "kd = 1e+308 is out of range: must be in [-1000, 1000]"),
+            ({"kp": 0.01, "ki": -1.0}, "ki = -1.0 is out of range: must be in [0, 1000]"),
+            ({"q_ref": -5.0}, "q_ref = -5.0 is out of range: must be in [0, 1e+12]"),
             ({"q_ref": 2e9}, "q_ref = 2000000000.0 must not exceed q_max = 1000000000.0"),
             ({"kp": 0.01, "p_min": 0.6, "p_max": 0.4}, "p_min = 0.6 must not exceed p_max = 0.4"),
             ({"derivative_on": "setpoint"}, "derivative_on = 'setpoint' is not allowed"),

@@ -180,3 +180,44 @@ def test_every_node_keeps_float_parameters_double(ros_env, tmp_path, exe, name, 
 
 def _has_service(probe, name):
     return any(n == name for n, _ in probe.node.get_service_names_and_types())
+
+
+def test_undeclared_and_out_of_range_parameters_are_refused_in_the_nodes_words(context):
+    """Issue 18, item 10: ``ros2 param set /aqm_tuner nonexistent 1`` answered "undeclared
+    parameter(s): []" (rclpy consumes its generator of names before formatting it), and a value
+    outside a descriptor's closed range was refused in rclpy's generic words."""
+    from rclpy.exceptions import ParameterNotDeclaredException
+
+    node = context()
+    specs = SPECS + [ParamSpec("q_ref", 100.0, "set point", min=0.0, max=1e12)]
+    params = NodeParameters(node, specs)
+    with pytest.raises(ParameterNotDeclaredException) as exc:
+        node.set_parameters_atomically([Parameter("nonexistent", value=1)])
+    assert "'nonexistent': glue_test has no such parameter" in str(exc.value)
+    with pytest.raises(ParameterNotDeclaredException) as exc:
+        node.set_parameters_atomically([Parameter("n", value=1.0)])
+    assert "did you mean 'N'?" in str(exc.value)
+    for value, text in ((-5.0, "q_ref = -5.0 is out of range: must be in [0, 1e+12] (set point)"),
+                        (float("nan"), "q_ref = nan is not finite: must be in [0, 1e+12]")):
+        res = node.set_parameters([Parameter("q_ref", value=value)])[0]
+        assert not res.successful and res.reason.startswith(text), res.reason
+    assert params["q_ref"] == 100.0 and node.get_parameter("q_ref").value == 100.0
+    assert node.set_parameters([Parameter("q_ref", value=150.0)])[0].successful
+    assert params["q_ref"] == 150.0
+    # the descriptor keeps its range (ros2 param describe, rqt)
+    d = node.describe_parameter("q_ref")
+    assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (0.0, 1e12)
+
+
+def test_the_parameter_service_names_an_undeclared_parameter(ros_env, tmp_path):
+    with Probe(ros_env) as probe:
+        proc = start_node("aqm_tuner", ros_env, tmp_path)
+        try:
+            assert wait_until(lambda: _has_service(probe, "/aqm_tuner/set_parameters"), 30), proc.output()
+            res = probe.set_parameters("/aqm_tuner", {"nonexistent": 1})[0]
+            assert not res.successful
+            assert "'nonexistent': aqm_tuner has no such parameter" in res.reason, res.reason
+            res = probe.set_parameters("/aqm_tuner", {"n": 40.0})[0]
+            assert "did you mean 'N'?" in res.reason, res.reason
+        finally:
+            assert proc.stop() == 0, proc.output()

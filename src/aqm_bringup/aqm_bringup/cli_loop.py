@@ -243,6 +243,22 @@ def _load(args, verb: str):
     return config, retunes
 
 
+#: what a node without a section in the config runs on, for the note below
+_DEFAULTS_SHOWN = {TUNER_NODE: ("N", "C", "Tp", "q0"), PLANT_NODE: ("N", "C", "Tp", "model"),
+                   CONTROLLER_NODE: ("law", "kp", "ki", "kd", "q_ref")}
+
+
+def _say_unconfigured(config) -> None:
+    """A note on stderr for each node the config file has no section for (issue 18: a config
+    without a tuner section ran on the tuner's built-in defaults without a word)."""
+    for node in config.unconfigured:
+        shown_values = ", ".join(f"{k} = {config.values[node][k]!r}" for k in _DEFAULTS_SHOWN[node])
+        print(f"note: {config.path} has no section for {node} (a 'ros__parameters' mapping under "
+              f"{node}, /{node} or /**/{node}): it runs on its built-in defaults ({shown_values}, ...)"
+              + (" and the command line's values" if config.overrides.get(node) else ""),
+              file=sys.stderr, flush=True)
+
+
 def _out_dir(args, verb: str) -> Path:
     if args.out:
         return Path(args.out)
@@ -418,6 +434,7 @@ def _simulate(args) -> int:
     from .loop_figures import plot_loop
 
     config, retunes = _load(args, "simulate")
+    _say_unconfigured(config)
     _ensure_packet_plant(config)
     out = None if args.no_plot else _make_out_dir(_out_dir(args, "simulate"))
     if not args.json:
@@ -468,6 +485,7 @@ def _start_run(args, config, retunes, domain: int, out: Path) -> int:
 
     from .orchestrate import RunFailed, StackRun, retune_event
 
+    _say_unconfigured(config)
     events = [retune_event(at, values) for at, values in retunes]
     duration = float(config.plant["duration"])
     log_dir = Path(tempfile.mkdtemp(prefix="ros_logs.", dir=out))

@@ -158,6 +158,8 @@ class StackConfig:
     overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     #: parameters for rclpy itself from the file (``use_sim_time``), per node
     ros: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: the nodes the file has no section for (they run on their built-in defaults)
+    unconfigured: tuple[str, ...] = ()
 
     @property
     def plant(self) -> dict[str, Any]:
@@ -195,9 +197,12 @@ def load_stack_config(path: str | os.PathLike | None,
     extra = _overrides(overrides, path)
     values, ros = {}, {}
     errors = []
+    unconfigured = []
     for node in NODE_SPECS:
         specs = specs_of(node)
         from_file = params_for_node(files, node)
+        if path is not None and not from_file:
+            unconfigured.append(node)
         builtin = {k: from_file.pop(k) for k in list(from_file) if k in ROS_BUILTIN}
         merged = {s.name: s.default for s in specs}
         try:
@@ -218,4 +223,4 @@ def load_stack_config(path: str | os.PathLike | None,
         values[node] = merged
     if errors:
         raise ParameterError("; ".join(errors))
-    return StackConfig(Path(path) if path is not None else None, values, extra, ros)
+    return StackConfig(Path(path) if path is not None else None, values, extra, ros, tuple(unconfigured))

@@ -343,3 +343,29 @@ def test_run_without_out_writes_into_the_directory_it_made(tmp_path, no_start, m
     assert len(made) == 1 and made[0].name.startswith("run-")
     argv = no_start.reexec[0]
     assert argv[-2:] == ["--out", str(made[0].resolve())]
+
+
+def test_a_config_without_a_node_section_says_so(tmp_path):
+    """Issue 18: a config without a tuner section ran on the tuner's built-in defaults without a word."""
+    cfg = tmp_path / "no_tuner.yaml"
+    cfg.write_text("aqm_plant:\n  ros__parameters:\n    duration: 2.0\n"
+                   "/**/aqm_pid_controller:\n  ros__parameters:\n    q_ref: 100.0\n")
+    rc, out, err = aqm(["simulate", "--config", cfg, "--no-plot", "--set", "aqm_tuner.N=40"])
+    assert rc == 0, err
+    notes = [line for line in err.splitlines() if line.startswith("note: ")]
+    assert len(notes) == 1 and "has no section for aqm_tuner" in notes[0], err
+    assert "built-in defaults (N = 40.0, C = 300.0, Tp = 0.2, q0 = 100.0, ...) and the command line's values" in notes[0]
+    rc, out, err = aqm(["simulate", "--no-plot", "--duration", "2"])     # the shipped config: no note
+    assert rc == 0 and "note:" not in err
+
+
+@pytest.mark.parametrize("args, text", [
+    (["--set", "aqm_plant.n=40"], "aqm_plant has no parameter 'n' (did you mean 'N'?)"),
+    (["--set", "aqm_tuner.tp=0.2"], "aqm_tuner has no parameter 'tp' (did you mean 'Tp'?)"),
+    (["--set", "aqm_tuner.w1_num=[0.0, 0.0]"], "w1 numerator = [0.0, 0.0] is the zero polynomial"),
+])
+def test_small_refusals_of_issue_18(tmp_path, args, text):
+    """Issue 18, item 10: no did-you-mean for a case slip; numpy reprs ([np.float64(0.0), ...])."""
+    rc, out, err = aqm(["simulate", "--no-plot", *args])
+    _refused(rc, out, err, text)
+    assert "np.float64" not in err

@@ -205,8 +205,19 @@ def defaults(specs: Iterable[ParamSpec]) -> dict[str, Any]:
 
 
 def did_you_mean(name: str, known: Iterable[str]) -> str:
-    """`` (did you mean 'x'?)`` for the closest of ``known`` to a misspelt ``name``, else ``""``."""
-    close = difflib.get_close_matches(name, list(known), n=1)
+    """`` (did you mean 'x'?)`` for the closest of ``known`` to a misspelt ``name``, else ``""``.
+
+    A name that differs only in case comes first (``n`` -> ``N``: difflib alone finds
+    nothing for a one-letter name), then difflib's closest match, also ignoring case.
+    """
+    known = list(known)
+    same = [k for k in known if k.lower() == name.lower()]
+    if same:
+        return f" (did you mean {same[0]!r}?)"
+    close = difflib.get_close_matches(name, known, n=1)
+    if not close:
+        lower = {k.lower(): k for k in known}
+        close = [lower[c] for c in difflib.get_close_matches(name.lower(), list(lower), n=1)]
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 

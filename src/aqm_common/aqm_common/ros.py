@@ -27,7 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterValueException, ParameterNotDeclaredException
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -78,6 +78,17 @@ def descriptor(spec: ParamSpec) -> ParameterDescriptor:
     elif closed and spec.kind == "int":
         d.integer_range = [IntegerRange(from_value=int(spec.min), to_value=int(spec.max), step=1)]
     return d
+
+
+def _outside(d: ParameterDescriptor, value: Any) -> bool:
+    """Whether rclpy would refuse ``value`` from the descriptor's range (NaN included)."""
+    ranges = d.floating_point_range or d.integer_range
+    if not ranges:
+        return False
+    lo, hi = ranges[0].from_value, ranges[0].to_value
+    items = value if isinstance(value, (list, tuple)) else [value]
+    numbers = [x for x in items if isinstance(x, (int, float)) and not isinstance(x, bool)]
+    return any(not lo <= x <= hi for x in numbers)
 
 
 def as_declared_type(spec: ParamSpec, value: Any) -> Any:
@@ -144,6 +155,8 @@ class NodeParameters:
         self._apply = apply
         self.values: dict[str, Any] = {name: s.default for name, s in self._specs.items()}
         self._pending: dict[str, Any] = {}
+        #: values outside a descriptor's range, held back from rclpy for _on_set to refuse
+        self._held_back: dict[str, Any] = {}
         self._declaring = True
         # start-up values (command line, parameter files) are checked first, so that
         # a refused one is reported with the same message as at run time
@@ -185,11 +198,26 @@ class NodeParameters:
         return self.values[name]
 
     def _on_pre_set(self, params: list[Parameter]) -> list[Parameter]:
-        """rclpy's pre-set hook: integers for float parameters become doubles."""
+        """rclpy's pre-set hook: integers for float parameters become doubles; an undeclared
+        name is refused here, by name (rclpy's own refusal says "undeclared parameter(s): []":
+        its check consumes the generator of names before it formats them)."""
         out = []
+        self._held_back = {}
         for p in params:
             spec = self._specs.get(p.name)
+            if spec is None and not self._node.has_parameter(p.name):
+                raise ParameterNotDeclaredException(
+                    f"{p.name!r}: {self._node.get_name()} has no such parameter"
+                    f"{did_you_mean(p.name, self._specs)}")
             value = p.value if spec is None else as_declared_type(spec, p.value)
+            if spec is not None and _outside(self._descriptors[p.name], value):
+                # rclpy would refuse it from the descriptor's range, before any callback, in
+                # its own words ("Parameter q_ref out of range Min: ..."); it goes on with the
+                # (valid) default in its place and _on_set refuses the real value in ours
+                self._held_back[p.name] = value
+                out.append(Parameter(p.name, value=spec.default if spec.kind != "float_array"
+                                     else list(spec.default)))
+                continue
             out.append(p if value is p.value else Parameter(p.name, value=value))
         return out
 
@@ -205,12 +233,13 @@ class NodeParameters:
     def _on_set(self, params) -> SetParametersResult:
         candidate = dict(self.values)
         changed: dict[str, Any] = {}
+        held, self._held_back = self._held_back, {}
         for p in params:
             spec = self._specs.get(p.name)
             if spec is None:  # e.g. use_sim_time, handled by rclpy
                 continue
             try:
-                changed[p.name] = validate(spec, p.value)
+                changed[p.name] = validate(spec, held[p.name] if p.name in held else p.value)
             except ParameterError as exc:
                 return self._refuse(params, str(exc))
         candidate.update(changed)

@@ -65,7 +65,7 @@ def _poly(name: str, coeffs) -> np.ndarray:
                          f"(docs/tuning.md, section 14)")
     c = np.trim_zeros(c, "f")
     if c.size == 0:
-        raise ValueError(f"{name} = {list(np.atleast_1d(coeffs))!r} is the zero polynomial")
+        raise ValueError(f"{name} = {[float(x) for x in np.atleast_1d(coeffs)]!r} is the zero polynomial")
     return c
 
 
