@@ -4,9 +4,15 @@
   node test: a second node publishes the probe's stray queue samples (a stamp 10 s in
   the past, one 10 s in the future, one of 2^31 - 1 s) during a lockstep run; the
   trajectory equals ``aqm simulate`` bit for bit, no reset, no lost sample.
+- ``test_the_probes_fault_sequence_on_one_lockstep_loop``: the probe's whole live
+  fault sequence on one lockstep run, asserted on its recording: strays from a
+  foreign node, a run-time retune, a restart of the tuner, 50 concurrent retunes, a
+  stall of the plant, a restart of the controller, a restart of the plant.
 """
 
 import math
+import os
+import signal
 import time
 
 import numpy as np
@@ -14,10 +20,10 @@ import pytest
 
 from aqm_common.interfaces import QUEUE_TOPIC
 from aqm_common.ros import loop_qos, time_msg
-from aqm_common.rosclient import BackgroundNode
+from aqm_common.rosclient import BackgroundNode, wait_future
 from aqm_common.timeutil import sec_to_ns
 from aqm_bringup.closed_loop import simulate
-from aqm_bringup.orchestrate import Event, StackRun
+from aqm_bringup.orchestrate import Event, StackRun, restart_event, retune_event
 from aqm_bringup.stack_config import find_config, load_stack_config
 from aqm_bringup.trace import trace_from_mcap
 
@@ -138,3 +144,184 @@ def rclpy_node(bg: BackgroundNode, name: str):
     node = rclpy.create_node(name, context=bg.context)
     bg.executor.add_node(node)
     return node
+
+
+
+# ------------------------------------------------------------------ the whole sequence
+def fifty_retunes(answers: list):
+    """An event action: 50 concurrent ~/retune calls on the run's own node; every answer kept."""
+    def action(run) -> str:
+        from std_srvs.srv import Trigger
+
+        from aqm_tuner.node import service_qos
+
+        # the restarted tuner is up once its adopted design is pushed (a killed tuner's service
+        # stays in the graph for the DDS lease, so wait_for_service alone proves nothing)
+        deadline = time.monotonic() + 30.0
+        while run._generation != (2.0, 1.0) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        client = run.ros.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
+        if not client.wait_for_service(timeout_sec=30.0):
+            return "the retune service did not appear"
+        # one call answered first: the new client is matched with the new tuner's server (a
+        # request sent before the match is lost; DDS discovery on a loaded machine can lag)
+        for _ in range(10):
+            first = client.call_async(Trigger.Request())
+            if wait_future(first, 3.0):
+                break
+        else:
+            return "the retune service never answered"
+        futures = [client.call_async(Trigger.Request()) for _ in range(50)]
+        deadline = time.monotonic() + 60.0
+        while not all(f.done() for f in futures) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        answers.extend(f.result() for f in futures if f.done())
+        return f"{len(answers)} answered, {sum(a.success for a in answers)} designed"
+    return action
+
+
+def stall(node: str, seconds: float):
+    def action(run) -> str:
+        pid = run.procs[node].pid
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(seconds)
+        os.kill(pid, signal.SIGCONT)
+        return f"SIGSTOP {seconds:g} s, SIGCONT"
+    return action
+
+
+def segments(mcap):
+    """The recording in log order, split at the plant's restart: per plant run, the telemetry
+    and the controller states as lists of key/value dicts (with their stamps)."""
+    from aqm_bringup.recorder import read_mcap
+    from aqm_common.interfaces import diagnostic_values
+
+    tel, states = [[]], [[]]
+    for topic, _, msg in read_mcap(mcap):
+        if topic == "/aqm_plant/telemetry":
+            v = diagnostic_values(msg)
+            if tel[-1] and v["samples"] < tel[-1][-1]["samples"]:
+                tel.append([])
+            tel[-1].append(v)
+        elif topic == "/aqm_pid_controller/state":
+            v = diagnostic_values(msg)
+            if states[-1] and v["t"] < states[-1][-1]["t"] - 5.0:
+                states.append([])
+            states[-1].append(v)
+    return tel, states
+
+
+def column(rows, key):
+    return np.array([r[key] for r in rows])
+
+
+def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
+    """Issue 18's live fault sequence as one integration test on a lockstep loop: every fault
+    the probe tried, in one run, and the recording read back."""
+    from aqm_tuner.design import design
+    from aqm_tuner.params import TUNER_PARAMS, controller_values, design_kwargs
+
+    duration, second = 50.0, 25.0
+    over = {"aqm_plant": {"duration": duration, "lockstep_timeout": 0.25}}
+    answers: list = []
+    probe = Probe(int(ros_env["ROS_DOMAIN_ID"]))
+    events = stray_events(probe, (11.0, 11.5, 12.0)) + [
+        retune_event(14.0, {"N": 40.0}),
+        restart_event(18.0, "aqm_tuner", down=0.5),
+        # pausing: the plant holds simulated time while the calls are answered
+        Event(22.0, "50 concurrent retunes", fifty_retunes(answers), pause=True),
+        Event(27.0, "stall of the plant", stall("aqm_plant", 2.0)),
+        restart_event(31.0, "aqm_pid_controller", down=0.5),
+        restart_event(40.0, "aqm_plant", down=0.5, duration=second),
+    ]
+    started = time.monotonic()
+    try:
+        run = StackRun(CONFIG, tmp_path, ros_env, overrides=over, duration=duration, events=events,
+                       log=lambda line: None)
+        outcome = run.run()
+    finally:
+        probe.close()
+    wall = time.monotonic() - started
+    print(f"fault sequence: {wall:.1f} s wall; " + "; ".join(f"{e.label}: {e.outcome}" for e in outcome.events))
+    assert [e.outcome for e in outcome.events[:4]] == ["sent 10 s in the past (stamp " +
+                                                       outcome.events[0].outcome.split("(stamp ")[1],
+                                                       outcome.events[1].outcome, outcome.events[2].outcome,
+                                                       "accepted"]
+    assert all(e.outcome.startswith("sent") for e in outcome.events[:3])
+    tel, states = segments(outcome.mcap)
+    assert len(tel) == 2 and len(states) == 2, (len(tel), len(states))
+    first, later = states
+
+    # 1. the strays: counted, ignored, no integrator wipe: until the tuner's restart the run
+    #    equals aqm simulate (with the same retune) bit for bit
+    config = load_stack_config(CONFIG, over)
+    ref = simulate(config, retunes=[(14.0, {"N": 40.0})]).trace
+    t1 = column(tel[0], "t")
+    upto = t1 < 18.0
+    n = int(np.count_nonzero(upto))
+    assert np.array_equal(column(tel[0], "q")[:n], ref["q"][:n])
+    assert np.array_equal(column(tel[0], "p")[:n], ref["p_plant"][:n] if "p_plant" in ref else ref["p"][:n]) \
+        or np.array_equal(column(tel[0], "p")[1:n], ref["p"][:n - 1])
+    # (the counters start again with the restarted controller at 31 s)
+    foreign = column(first, "foreign_samples")
+    assert foreign.max() == 3.0 and column(first, "resets").max() == 0.0
+    held = column(first, "held_samples")
+    assert held[:-2].max() == 0.0       # the last two: the plant's restart, below
+    # 2. no lost samples counted, anywhere (per stream; the strays' sequence numbers never enter)
+    assert column(first, "lost_samples").max() == 0.0 and column(later, "lost_samples").max() == 0.0
+
+    # 3. no silent overwrite of gains: from the retune on, the controller ran the N = 40 design
+    #    (the restarted tuner adopted it; the 50 retunes designed it again), never the params
+    #    file's N = 50 design again
+    defaults = {s.name: s.default for s in TUNER_PARAMS}
+    want50 = controller_values(design(**design_kwargs(defaults)).to_dict(), defaults)
+    want40 = controller_values(design(**design_kwargs({**defaults, "N": 40.0})).to_dict(),
+                               {**defaults, "N": 40.0})
+    kp = np.concatenate([column(first, "kp"), column(later, "kp")])
+    t_all = np.concatenate([column(first, "t"), column(later, "t") + 1e6])   # later: after
+    after_retune = t_all >= 14.0
+    # the controller restarted at 31 s runs its own start-up gains until the tuner re-pushes
+    # (within a watch period: docs/stack.md); those samples are the restarted process's first
+    tuned = np.abs(kp / want40["kp"] - 1.0) < 1e-6
+    own = np.flatnonzero(after_retune & ~tuned)
+    if own.size:
+        repushed = np.flatnonzero(tuned & (np.arange(kp.size) > own[0]))[0]
+        assert np.all((t_all[own] >= 31.0) & (own < repushed)), t_all[own]
+        assert np.all(kp[own] == 3.845e-3)         # the controller's own start-up kp
+        assert t_all[repushed] - t_all[own[0]] < 5.0
+    assert not np.any(kp[after_retune] == want50["kp"])
+    assert "adopting that network" in outcome.logs["aqm_tuner"].read_text()
+
+    # 4. the 50 concurrent retunes: every one answered, one designed at a time, the rest busy
+    assert len(answers) == 50
+    busy = [a.message for a in answers if not a.success]
+    assert all(m.startswith("busy: design ") and m.endswith(" in progress") for m in busy), busy
+    assert sum(a.success for a in answers) >= 1
+
+    # 5. the stall of the plant (lockstep): simulated time stood still, nothing stale (the
+    #    controller runs on the plant's clock); the plant's own stall is no miss, but answers
+    #    its stopped reader dropped come with the writer's next heartbeat, so a few samples
+    #    right after it can miss (as after a cut link, docs/stack.md); the other misses are
+    #    the controller's restart
+    assert column(first, "failsafe_entries").max() == 0.0
+    misses = column(tel[0], "lockstep_misses")
+    t_miss = t1[1:][np.diff(misses) > 0]
+    assert t_miss.size >= 1 and np.all(((t_miss >= 27.0) & (t_miss < 28.0)) | (t_miss >= 31.0)), t_miss
+    assert np.any(t_miss >= 31.0)
+
+    # 6. the controller's restart: it took over from the plant's p in force
+    takeover = column(first, "takeover_p")
+    assert np.any(np.isfinite(takeover[column(first, "t") >= 31.0]))
+
+    # 7. the plant's restart: a new stream (locked after the old one fell silent), its own
+    #    backward jump persisted, so the law was reset once, at the new run
+    assert later[-1]["stream_locks"] == 2.0 and later[-1]["resets"] == 1.0
+    assert later[-1]["held_samples"] == 2.0
+    assert tel[1][-1]["samples"] == second / T
+
+    # 8. and the loop is still regulated: the end of each plant run within 5 % of q0
+    for rows, t_end in ((tel[0], 40.0), (tel[1], second)):
+        t, q = column(rows, "t"), column(rows, "q")
+        last = (t >= t_end - 6.0) & (t < t_end)
+        assert np.max(np.abs(q[last] - 100.0)) <= 5.0, (t_end, q[last].min(), q[last].max())
+    assert all(rc == 0 for rc in outcome.returncodes.values()), outcome.returncodes

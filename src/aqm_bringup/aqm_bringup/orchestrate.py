@@ -77,12 +77,15 @@ def retune_event(at: float, values: Mapping[str, float]) -> Event:
     return Event(at, label, lambda run: run.retune(values), values, pause=True)
 
 
-def restart_event(at: float, node: str = "aqm_pid_controller", down: float = 1.0) -> Event:
-    """Kill ``node`` (SIGKILL) at ``at``, leave it down for ``down`` wall seconds, start it again."""
+def restart_event(at: float, node: str = "aqm_pid_controller", down: float = 1.0,
+                  **params: Any) -> Event:
+    """Kill ``node`` (SIGKILL) at ``at``, leave it down for ``down`` wall seconds, start it again
+    (with ``params`` on top of the run's: a restarted plant starts its simulated time at 0 again,
+    so give it the ``duration`` it has left to run)."""
     def action(run: "StackRun") -> str:
         run.procs[node].kill()
         time.sleep(down)
-        run.start_process(node)
+        run.start_process(node, **params)
         return f"killed, restarted after {down:g} s (pid {run.procs[node].pid})"
     return Event(at, f"restart {node}", action)
 
@@ -330,10 +333,10 @@ class StackRun:
                 raise RunFailed(f"could not resume the plant after {ev.label}: {resumed}")
 
     def _loop(self) -> None:
-        plant = self.procs[PLANT_NODE]
         pending = list(self.events)
         last_t, last_change = self._t_sim, time.monotonic()
-        while plant.proc.poll() is None:
+        # the plant's process is looked up each time: an event may restart it
+        while self.procs[PLANT_NODE].proc.poll() is None:
             time.sleep(0.05)
             self._poll_telemetry()
             self._check_alive(allow_exit=(PLANT_NODE,))
@@ -348,6 +351,7 @@ class StackRun:
             self._progress()
         self._poll_telemetry()
         self._progress(force=True)
+        plant = self.procs[PLANT_NODE]
         rc = plant.proc.returncode
         if rc != 0:
             raise RunFailed(f"{PLANT_NODE} exited with status {rc}; end of its log:\n{_tail(plant.log_path)}")

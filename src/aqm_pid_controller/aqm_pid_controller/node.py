@@ -115,8 +115,12 @@ class ControllerNode(Node):
             self._warn_foreign(info.get("publisher_gid"), received)
             return
         self._publish(stamp, p)
-        # everything below comes after the answer is out
-        sup.answered(ns_to_sec(self._clock.now().nanoseconds), received, time.perf_counter())
+        # everything below comes after the answer is out; the arrival on the node clock, unless
+        # that clock has not started (sim time before the first /clock: 0), which would make
+        # the first /clock look like a silence since t = 0 (a restarted controller entered the
+        # fail-safe for a few ms at its first /clock)
+        now_ns = self._clock.now().nanoseconds
+        sup.answered(ns_to_sec(now_ns) if now_ns > 0 else None, received, time.perf_counter())
         if sup.state_due():
             self._publish_state(stamp_ns)
         if failsafe and not sup.failsafe:

@@ -188,15 +188,16 @@ class LawSupervisor:
         """Queue samples of the locked streams the middleware dropped (sequence gaps)."""
         return self.streams.lost_samples
 
-    def answered(self, arrival: float, received: float | None = None,
+    def answered(self, arrival: float | None, received: float | None = None,
                  now: float | None = None) -> None:
         """After the answer is out: the sample's arrival [s, the stale check's clock] and latency.
 
         ``received`` and ``now`` are ``time.perf_counter()`` at the callback's
         entry and after the answer was published; their difference is the
-        latency.  A valid sample is a sign of life for :meth:`check_stale`.
+        latency.  A valid sample is a sign of life for :meth:`check_stale`;
+        ``arrival`` None (the clock has not started) is none.
         """
-        if self._valid:
+        if self._valid and arrival is not None:
             self._arrival_prev = arrival
         if received is not None and now is not None:
             self.latency_stats.add(now - received)

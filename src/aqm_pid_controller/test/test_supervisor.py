@@ -220,3 +220,16 @@ def test_state_decimation(n, due):
     sup.answer(2.0, 100.0)
     sup.answered(2.0)
     assert sup.state_due() == (7 % 2 == 0)
+
+
+def test_an_arrival_before_the_clock_started_is_no_time_base_for_the_stale_check():
+    """Found with issue 18's fault sequence: a controller restarted into a sim-time loop answers
+    its first sample before its first /clock (the clock reads 0); that arrival made the first
+    /clock (t = 31 s) look like 31 s of silence, and the fail-safe started for a few ms."""
+    sup = supervised({"stale_timeout": 1.0})
+    sup.answer(31.0, 100.0)
+    sup.answered(None)                      # the node clock had not started
+    assert sup.check_stale(31.005) is None and not sup.failsafe
+    sup.answer(31.01, 100.0)
+    sup.answered(31.01)
+    assert sup.check_stale(31.5) is None and sup.check_stale(32.2) is not None

@@ -24,7 +24,9 @@ its reliable readers are ready and sample 0 is not lost), *running*,
   another stamp updates p but does not release the wait (``late_answers``);
   without the answer for ``lockstep_timeout`` s the plant goes on with the last
   p (``lockstep_misses``; the timeout is checked at every tick, so it is
-  declared at most one tick period late).
+  declared at most one tick period late).  A stall of the plant itself (ticks
+  more than ``RESYNC`` apart) extends the wait by the stall: it is no lateness of
+  the controller, whose answer is taken next.
 - real time (``real_time_factor`` > 0): sample k is due at wall time
   ``start + k * sample_period / real_time_factor``; each tick publishes the
   samples that are due (at most ``CATCH_UP`` per tick), each advance with the p
@@ -154,6 +156,7 @@ class PlantProtocol:
         self._wait_started = 0.0
         self._settle_until = 0.0
         self._wall_start = 0.0     # real time: wall time at which sample 0 is due
+        self._last_tick: float | None = None   # wall time of the previous tick
         self._interval = (0.0 if self.lockstep
                           else ns_to_sec(sim.sample_period_ns) / self.real_time_factor)
         # counters (published with the telemetry)
@@ -204,8 +207,14 @@ class PlantProtocol:
     def tick(self, now: float) -> None:
         """The periodic timer: start-up wait, settling, lockstep timeout, real-time pacing."""
         phase = self.phase
+        last, self._last_tick = self._last_tick, now
         if phase is Phase.RUNNING:
             if self.lockstep:
+                if (self.awaiting_ns is not None and last is not None
+                        and now - last > RESYNC + self.tick_period):
+                    # the plant itself stalled (SIGSTOP, a suspended machine): its own stall is
+                    # no lateness of the controller, whose answer may be waiting to be taken
+                    self._deadline += now - last
                 if self.awaiting_ns is not None and now >= self._deadline:
                     self.lockstep_misses += 1
                     self.awaiting_ns = None

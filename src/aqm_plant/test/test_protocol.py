@@ -444,3 +444,18 @@ def test_lockstep_equals_the_in_process_loop_bit_for_bit():
             sim.set_mark_probability(law(ref["q"]))
         sim.advance()
     assert len(io.published) == 100
+
+
+def test_lockstep_a_stall_of_the_plant_is_no_miss():
+    """Found with issue 18's fault sequence: SIGSTOP of a lockstep plant for 2 s; on SIGCONT its
+    timer ran before the answer waiting in the queue and counted a miss (then held the old p)."""
+    proto, io, sim = make(timeout=0.25)
+    proto.start(0.0)
+    proto.tick(0.01)
+    assert proto.awaiting_ns == 0
+    proto.tick(2.01)                    # stalled for 2 s: no miss, the wait goes on
+    assert proto.lockstep_misses == 0 and proto.awaiting_ns == 0
+    proto.on_answer(0, 0.3, 2.011)      # the answer that waited in the queue
+    assert io.stamps == [0, T_NS] and sim.sample()["p"] == 0.3
+    proto.tick(2.3)                     # and a real timeout still counts
+    assert proto.lockstep_misses == 1
