@@ -1,8 +1,8 @@
 # A live demo: the paper's example (config/paper_example.yaml) in real time, running
 # until it is stopped, for exploring the loop from another shell with the ros2 CLI
 # (README, "The nodes with a ROS 2 Jazzy install").  The plant advances against the
-# wall clock and applies whatever p arrived last; the controller and the tuner run
-# on the plant's /clock, which here moves at wall-clock pace.
+# wall clock and applies whatever p arrived last; the controller runs on the
+# plant's /clock, which here moves at wall-clock pace (the tuner on the wall clock).
 #
 #   ros2 run aqm_pid_controller aqm_pid_controller --ros-args --params-file config/live_demo.yaml
 #   ros2 run aqm_tuner aqm_tuner --ros-args --params-file config/live_demo.yaml
