@@ -86,19 +86,30 @@ def test_strays_from_another_node_leave_the_lockstep_run_unchanged(ros_env, tmp_
     assert [e.outcome.split(" ")[0] for e in outcome.events] == ["sent"] * 3, outcome.events
     trace = trace_from_mcap(outcome.mcap)
     n = int(round(duration / T))
-    # the strays are on the wire (recorded), never answered
-    assert outcome.counts["/queue_length"] == n + 3
-    assert outcome.counts["/mark_probability"] == n
-    # bit for bit the in-process loop: the strays changed nothing
     ref = simulate(load_stack_config(CONFIG, over)).trace
-    assert len(trace) == len(ref) == n
-    for key in ("q", "p", "W"):
-        assert np.array_equal(ref[key], trace[key]), key
-    # and the controller says so: three foreign samples, no reset, nothing held or lost
-    assert trace["ctl.foreign_samples"][-1] == 3.0
-    assert trace["ctl.resets"][-1] == 0.0 and trace["ctl.gaps"][-1] == 0.0
-    assert trace["ctl.held_samples"][-1] == 0.0 and trace["ctl.lost_samples"][-1] == 0.0
-    assert trace["ctl.stream_locks"][-1] == 1.0
+    last = {k[4:]: trace[k][-1] for k in trace.columns if k.startswith("ctl.")}
+    problems = []     # every one is listed (before the fix: answered, reset, lost, not equal)
+    # the strays are on the wire (recorded), never answered
+    if outcome.counts["/queue_length"] != n + 3:
+        problems.append(f"{outcome.counts['/queue_length']} queue messages recorded, not {n + 3}")
+    if outcome.counts["/mark_probability"] != n:
+        problems.append(f"{outcome.counts['/mark_probability'] - n} strays answered")
+    # the controller: no reset, no gap, nothing lost (defect 2: ~14,000 per stray)
+    for key in ("resets", "gaps", "lost_samples", "held_samples"):
+        if last.get(key) != 0.0:
+            problems.append(f"{key} = {last.get(key)}")
+    if last.get("foreign_samples") != 3.0 or last.get("stream_locks") != 1.0:
+        problems.append(f"foreign_samples = {last.get('foreign_samples')}, "
+                        f"stream_locks = {last.get('stream_locks')}")
+    # bit for bit the in-process loop: the strays changed nothing (no integrator wipe)
+    if len(trace) != len(ref) or len(trace) != n:
+        problems.append(f"{len(trace)} samples, the in-process loop {len(ref)}")
+    else:
+        for key in ("q", "p", "W"):
+            if not np.array_equal(ref[key], trace[key]):
+                k = int(np.flatnonzero(ref[key] != trace[key])[0])
+                problems.append(f"{key} differs from aqm simulate from t = {trace['t'][k]:g} s")
+    assert not problems, problems
     assert np.all(np.isfinite(trace["ctl.integral"])) and not math.isnan(trace["p"][-1])
 
 

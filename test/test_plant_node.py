@@ -350,20 +350,19 @@ def test_real_time_plant_resynchronises_after_a_stall(ros_env, tmp_path):
         os.kill(node.pid, signal.SIGCONT)
         resumed = time.monotonic()
         n0 = len(probe.snapshot(TELEMETRY))
-        assert wait_until(lambda: any(diagnostic_values(m)["stalls"] >= 1.0
-                                      for m in probe.snapshot(TELEMETRY)[n0:]), 10.0), node.output()
+        assert wait_until(lambda: len(probe.snapshot(TELEMETRY)) > n0, 10.0), node.output()
         t_resumed = diagnostic_values(probe.snapshot(TELEMETRY)[n0])["t"]
         time.sleep(1.5)
         msgs = [diagnostic_values(m) for m in probe.snapshot(TELEMETRY)]
         window = time.monotonic() - resumed
         assert node.stop() == 0
     last = msgs[-1]
-    assert last["stalls"] == 1.0
-    # the wall time not caught up: about the stop (the plant was a few ms behind already)
-    assert stop - 0.5 < last["skipped_time"] < stop + 1.0, last
     # no catch-up: simulated time advanced no faster than the wall clock after the resume
     # (catching up the 3 s would have put it ~3 s ahead of the wall time within a second)
     assert last["t"] - t_resumed <= window + 0.2, (last["t"], t_resumed, window)
+    assert last["stalls"] == 1.0
+    # the wall time not caught up: about the stop (the plant was a few ms behind already)
+    assert stop - 0.5 < last["skipped_time"] < stop + 1.0, last
     # stamps continuous: one sample period apart throughout
     ts = [m["t"] for m in msgs]
     assert all(abs(b - a - 0.01) < 1e-9 for a, b in zip(ts, ts[1:]))

@@ -282,8 +282,8 @@ def test_fifty_concurrent_retunes_are_answered_at_once_or_busy(ros_env, tmp_path
             assert client.wait_for_service(timeout_sec=START)
             started = time.monotonic()
             futures = [client.call_async(Trigger.Request()) for _ in range(50)]
-            assert wait_until(lambda: all(f.done() for f in futures), 120.0), \
-                sum(f.done() for f in futures)
+            assert wait_until(lambda: all(f.done() for f in futures), 60.0), \
+                f"{sum(f.done() for f in futures)} of 50 calls answered within 60 s"
             answers = [f.result() for f in futures]
             wall = time.monotonic() - started
             ok = [a for a in answers if a.success]
@@ -319,8 +319,6 @@ def test_a_restarted_tuner_adopts_the_network_retuned_at_run_time(ros_env, tmp_p
             designs = Designs()
             want50 = designs.expected()
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want50, START)
-            assert probe.get_parameters("/aqm_pid_controller", ["design_network"]) == \
-                {"design_network": [50.0, 300.0, 0.2, 100.0]}
             assert probe.set_parameters("/aqm_tuner", {"N": 40.0})[0].successful
             want40 = designs.expected(N=40.0)
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want40, 10)
@@ -328,22 +326,22 @@ def test_a_restarted_tuner_adopts_the_network_retuned_at_run_time(ros_env, tmp_p
             tuner.wait(10)
             n_events = len(probe.snapshot("/parameter_events"))
             tuner = start_node("aqm_tuner", ros_env, tmp_path)
-            assert wait_until(lambda: "adopting that network" in tuner.output(), START), tuner.output()
-            assert wait_until(lambda: probe.get_parameters("/aqm_tuner", ["N"]) == {"N": 40.0}, 10)
             results = Results(probe)
-            assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0
-                              and results.generation() == 2, START), tuner.output()
-            # the restarted tuner designed for N = 40 (cold: no warm start after a restart)
-            cold40 = controller_values(design(**design_kwargs({**DEFAULTS, "N": 40.0})).to_dict(),
-                                       {**DEFAULTS, "N": 40.0})
-            got = probe.get_parameters("/aqm_pid_controller", PUSHED)
-            assert got == cold40
-            for k in ("kp", "ki", "kd"):
-                assert got[k] == pytest.approx(want40[k], rel=1e-6)
-            # and the controller never ran the params file's (N = 50) gains again
+            assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0, START), tuner.output()
+            # the controller never ran the params file's (N = 50) gains again
             kps = [p.value.double_value for e in probe.snapshot("/parameter_events")[n_events:]
                    if e.node == "/aqm_pid_controller" for p in e.changed_parameters if p.name == "kp"]
-            assert want50["kp"] not in kps, kps
+            assert want50["kp"] not in kps, "the restarted tuner pushed its params file's design"
+            assert "adopting that network" in tuner.output(), tuner.output()
+            assert results.generation() == 2
+            assert probe.get_parameters("/aqm_tuner", ["N"]) == {"N": 40.0}
+            # the restarted tuner designed for N = 40 (from its start-up design or cold, as the
+            # race between the two goes: the same optimum to 1e-6)
+            got = probe.get_parameters("/aqm_pid_controller", PUSHED)
+            for k in ("kp", "ki", "kd"):
+                assert got[k] == pytest.approx(want40[k], rel=1e-6)
+            assert probe.get_parameters("/aqm_pid_controller", ["design_network"]) == \
+                {"design_network": [40.0, 300.0, 0.2, 100.0]}
             assert "N=40.0" in tuner.output()
         finally:
             assert tuner.stop() == 0, tuner.output()

@@ -59,8 +59,6 @@ def test_bad_input():
 def test_a_settling_in_the_last_quarter_counts_as_none():
     """Issue 18, defect 9: a noisy loop that sat in the 2 % band for its last samples 'settled'
     at t = 99.7 s of 100, and the percentiles were taken over a handful of samples."""
-    from aqm_bringup.metrics import window_rule
-
     t = np.arange(10_000) * 0.01
     rng = np.random.default_rng(3)
     q = 100.0 + 10.0 * rng.standard_normal(t.size)
@@ -71,6 +69,8 @@ def test_a_settling_in_the_last_quarter_counts_as_none():
     assert m["transient_end"] == pytest.approx(49.995) and m["window_samples"] == 5000.0
     # the percentiles of the noise, not of the last 25 samples
     assert m["q_p95"] - m["q_p5"] > 25.0
+    from aqm_bringup.metrics import window_rule
+
     assert window_rule(m) == ("t >= 49.995 s, 5000 samples, from half the run: no 2 % settling "
                               "before the last quarter of the run")
     # a settling before the last quarter still opens the window
