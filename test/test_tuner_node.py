@@ -17,7 +17,6 @@ from std_srvs.srv import Trigger  # noqa: E402
 from aqm_common.interfaces import diagnostic_values  # noqa: E402
 from aqm_common.ros import latched_qos  # noqa: E402
 from aqm_tuner.design import design  # noqa: E402
-from aqm_tuner.node import service_qos  # noqa: E402
 from aqm_tuner.params import TUNER_PARAMS, controller_values, design_kwargs  # noqa: E402
 from aqm_tuner.push import design_from_result  # noqa: E402
 
@@ -191,6 +190,8 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want_slow, 10)
 
             # ~/retune: the Trigger waits for its design and push; reads are answered meanwhile
+            from aqm_tuner.node import service_qos
+
             # one client for the 50 calls: its response queue must hold them all (rclpy's
             # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
             client = probe.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
@@ -276,6 +277,8 @@ def test_fifty_concurrent_retunes_are_answered_at_once_or_busy(ros_env, tmp_path
         try:
             results = Results(probe)
             assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0, START), tuner.output()
+            from aqm_tuner.node import service_qos
+
             # one client for the 50 calls: its response queue must hold them all (rclpy's
             # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
             client = probe.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
