@@ -190,11 +190,12 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want_slow, 10)
 
             # ~/retune: the Trigger waits for its design and push; reads are answered meanwhile
-            from aqm_tuner.node import service_qos
+            from rclpy.qos import QoSProfile
 
             # one client for the 50 calls: its response queue must hold them all (rclpy's
             # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
-            client = probe.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
+            client = probe.node.create_client(Trigger, "/aqm_tuner/retune",
+                                              qos_profile=QoSProfile(depth=100))
             assert client.wait_for_service(timeout_sec=10)
             future = client.call_async(Trigger.Request())
             assert wait_until(lambda: results.generation() == gen + 1, 10)
@@ -277,11 +278,12 @@ def test_fifty_concurrent_retunes_are_answered_at_once_or_busy(ros_env, tmp_path
         try:
             results = Results(probe)
             assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0, START), tuner.output()
-            from aqm_tuner.node import service_qos
+            from rclpy.qos import QoSProfile
 
             # one client for the 50 calls: its response queue must hold them all (rclpy's
             # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
-            client = probe.node.create_client(Trigger, "/aqm_tuner/retune", qos_profile=service_qos())
+            client = probe.node.create_client(Trigger, "/aqm_tuner/retune",
+                                              qos_profile=QoSProfile(depth=100))
             assert client.wait_for_service(timeout_sec=START)
             started = time.monotonic()
             futures = [client.call_async(Trigger.Request()) for _ in range(50)]
