@@ -489,3 +489,21 @@ def test_parameter_sets_apply_entirely_or_change_nothing(ros_env, tmp_path):
         time.sleep(0.3)
         last = loop.states()[-1]
         assert (last["kp"], last["ki"], last["kd"]) == (0.004, 5e-4, 0.001)
+
+
+def test_a_controller_started_into_a_sim_time_loop_is_not_stale_at_its_first_clock(ros_env, tmp_path):
+    """Found with issue 18's fault sequence: a controller restarted into a running sim-time loop
+    answered its first sample before its first /clock (its clock read 0); the first /clock
+    (t = 31 s) then looked like 31 s without a sample and the fail-safe started (for a few ms,
+    until the next sample; with ``failsafe: value`` it published the fail-safe p)."""
+    params = {"use_sim_time": True, "stale_timeout": 1.0, "failsafe": "value", "failsafe_p": 0.25}
+    with controller(ros_env, tmp_path, params) as (probe, loop, node):
+        clock = probe.publisher("/clock", Clock)
+        assert wait_until(lambda: clock.get_subscription_count() >= 1, START)
+        loop.exchange([(31 * T0_NS, 150.0)], node)        # before any /clock
+        for k in range(5):                                 # then the loop's clock: 31 s on
+            clock.publish(Clock(clock=time_msg(31 * T0_NS + k * 10_000_000)))
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert len(loop.marks) == 1, loop.marks            # no fail-safe answer
+        assert all(s["failsafe_entries"] == 0.0 for s in loop.states())
