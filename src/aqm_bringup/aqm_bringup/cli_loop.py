@@ -174,7 +174,7 @@ def _retunes(args, config) -> list[tuple[float, dict[str, float]]]:
 
 
 def _transient(args, config) -> float | None:
-    """``--transient S``: a number in [0, duration) [s], or None (the settling-time rule)."""
+    """``--transient S``: a number in [0, duration - sample_period) [s], or None (the settling-time rule)."""
     if args.transient is None:
         return None
     value = float(_number("--transient", args.transient))

@@ -92,6 +92,7 @@ class TunerNode(Node):
         self._controller_seen = False
         self._missing_logged = False
         self._reading_network = False   # the controller's design_network is being read
+        self._reading_since = 0.0
         self._adopting = False          # the parameter change adopts the controller's network
         self._started = time.monotonic()
         self.book = PushBookkeeping(startup_check=True)
@@ -256,8 +257,12 @@ class TunerNode(Node):
             self._controller_seen = True
             self.get_logger().info(f"controller {self._controller_name()} is available")
         if self.book.startup_check_pending:
-            if not self._reading_network:
+            # one read at a time; a read without an answer (the controller went away) is
+            # given up after push_timeout and made again
+            if (not self._reading_network
+                    or time.monotonic() - self._reading_since > self.params["push_timeout"]):
                 self._reading_network = True
+                self._reading_since = time.monotonic()
                 self._controller.get_parameters(
                     ["design_network"], callback=quiet_on_shutdown(self, self._on_design_network))
             return
