@@ -164,7 +164,8 @@ def test_a_parameter_set_applies_entirely_or_changes_nothing(name, changes, even
         return
     applied = {k: v for k, v in changes.items() if k != "use_sim_time"}
     for k, v in applied.items():
-        assert law.values[k] == v or (isinstance(v, int) and law.values[k] == float(v))
+        assert (law.values[k] == v or (isinstance(v, int) and law.values[k] == float(v))
+                or (isinstance(v, list) and law.values[k] == tuple(v)))   # arrays are stored as tuples
     assert {k: v for k, v in law.values.items() if k not in applied} == \
         {k: v for k, v in before.items() if k not in applied}
     twin.set_params(changes)                               # the same set, the same law
