@@ -129,15 +129,19 @@ def _handle_class():
             if rcutils.rcutils_uint8_array_init(ctypes.byref(self._bytes), 256,
                                                 ctypes.byref(allocator)) != 0:
                 raise MemoryError("rcutils_uint8_array_init failed")
+            # made once: the take is on the loop's critical path
+            self._take = rcl.rcl_take_serialized_message
+            self._args = (ctypes.c_void_p(self.pointer), ctypes.byref(self._bytes),
+                          ctypes.byref(self._info), None)
 
         def take_message(self, msg_type, raw: bool):
-            ret = rcl.rcl_take_serialized_message(self.pointer, ctypes.byref(self._bytes),
-                                                  ctypes.byref(self._info), None)
+            ret = self._take(*self._args)
             if ret == _TAKE_FAILED:
                 return None
             if ret != 0:
                 raise RuntimeError(f"rcl_take_serialized_message failed ({ret})")
-            data = ctypes.string_at(self._bytes.buffer, self._bytes.buffer_length)
+            buf = self._bytes
+            data = ctypes.string_at(buf.buffer, buf.buffer_length)
             info = self._info
             pub_seq, rec_seq = info.publication_sequence_number, info.reception_sequence_number
             return (data if raw else deserialize_message(data, msg_type), {
