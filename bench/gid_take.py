@@ -1,6 +1,6 @@
 """Cost of one take: rclpy's take_message vs the GID take (aqm_common.publisher_gid), side by side.
 
-    scripts/isolated .venv/bin/python bench/bench_gid_take.py
+    scripts/isolated .venv/bin/python bench/gid_take.py
 
 2000 PointStamped messages queued, then taken to the end by each subscription handle, 5
 interleaved rounds (the order alternates); prints the median per message and the ratio.
