@@ -1,6 +1,7 @@
 """The aqm_tuner node as a process, with the real controller: push, retune, refusals, re-push,
 designs in the worker (parameter reads answered during a design, superseded designs, SIGINT)."""
 
+import re
 import time
 
 import pytest
@@ -189,7 +190,12 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want_slow, 10)
 
             # ~/retune: the Trigger waits for its design and push; reads are answered meanwhile
-            client = probe.node.create_client(Trigger, "/aqm_tuner/retune")
+            from rclpy.qos import QoSProfile
+
+            # one client for the 50 calls: its response queue must hold them all (rclpy's
+            # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
+            client = probe.node.create_client(Trigger, "/aqm_tuner/retune",
+                                              qos_profile=QoSProfile(depth=100))
             assert client.wait_for_service(timeout_sec=10)
             future = client.call_async(Trigger.Request())
             assert wait_until(lambda: results.generation() == gen + 1, 10)
@@ -259,3 +265,89 @@ def test_refused_start_up(ros_env, tmp_path, params, text):
     last = out.strip().splitlines()[-1]
     assert last.startswith("error: ") and text in last, out
     assert "Traceback" not in out, out
+
+
+def test_fifty_concurrent_retunes_are_answered_at_once_or_busy(ros_env, tmp_path):
+    """Issue 18, defect 5: 50 concurrent ~/retune calls, as the probe made them: before, 10
+    were answered within 60 s and the rest waited without a word. Now one call designs and
+    pushes, every other one is answered at once ``busy: design N in progress``; the tuner
+    answers parameter reads meanwhile and the controller gets the one design."""
+    with Probe(ros_env) as probe:
+        ctl = start_node("aqm_pid_controller", ros_env, tmp_path)
+        tuner = start_node("aqm_tuner", ros_env, tmp_path, params=SLOW)
+        try:
+            results = Results(probe)
+            assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0, START), tuner.output()
+            from rclpy.qos import QoSProfile
+
+            # one client for the 50 calls: its response queue must hold them all (rclpy's
+            # default keeps 10; 50 separate callers, e.g. `ros2 service call`, have one each)
+            client = probe.node.create_client(Trigger, "/aqm_tuner/retune",
+                                              qos_profile=QoSProfile(depth=100))
+            assert client.wait_for_service(timeout_sec=START)
+            started = time.monotonic()
+            futures = [client.call_async(Trigger.Request()) for _ in range(50)]
+            assert wait_until(lambda: all(f.done() for f in futures), 60.0), \
+                f"{sum(f.done() for f in futures)} of 50 calls answered within 60 s"
+            answers = [f.result() for f in futures]
+            wall = time.monotonic() - started
+            ok = [a for a in answers if a.success]
+            busy = [a for a in answers if not a.success]
+            assert len(ok) >= 1, [a.message for a in answers]
+            matches = [re.fullmatch(r"busy: design (\d+) in progress", a.message) for a in busy]
+            assert all(matches), [a.message for a in busy]
+            # each busy answer names a generation a successful call designed
+            assert {int(m.group(1)) for m in matches} <= set(range(2, 2 + len(ok)))
+            # the busy calls were not designed: one generation per successful call, no more
+            assert results.generation() == 1 + len(ok)
+            assert all("Kp=" in a.message for a in ok)
+            assert probe.get_parameters("/aqm_tuner", ["N"]) == {"N": 50.0}
+            print(f"50 concurrent retunes: {len(ok)} designed, {len(busy)} busy, all answered "
+                  f"in {wall:.2f} s")
+        finally:
+            assert tuner.stop() == 0, tuner.output()
+            assert ctl.stop() == 0
+
+
+def test_a_restarted_tuner_adopts_the_network_retuned_at_run_time(ros_env, tmp_path):
+    """Issue 18, defect 3: a restarted tuner re-designed for its params-file network and pushed
+    over the network set at run time. Now the controller carries the network its gains were
+    designed for (``design_network``) and a starting tuner adopts it, says so, and the
+    controller's gains are never set back to the params file's design."""
+    from rcl_interfaces.msg import ParameterEvent
+
+    with Probe(ros_env) as probe:
+        probe.subscribe("/parameter_events", ParameterEvent)
+        ctl = start_node("aqm_pid_controller", ros_env, tmp_path)
+        tuner = start_node("aqm_tuner", ros_env, tmp_path)
+        try:
+            designs = Designs()
+            want50 = designs.expected()
+            assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want50, START)
+            assert probe.set_parameters("/aqm_tuner", {"N": 40.0})[0].successful
+            want40 = designs.expected(N=40.0)
+            assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want40, 10)
+            tuner.proc.kill()                       # a crash; its supervisor restarts it
+            tuner.wait(10)
+            n_events = len(probe.snapshot("/parameter_events"))
+            tuner = start_node("aqm_tuner", ros_env, tmp_path)
+            results = Results(probe)
+            assert wait_until(lambda: (results.latest() or {}).get("pushed") == 1.0, START), tuner.output()
+            # the controller never ran the params file's (N = 50) gains again
+            kps = [p.value.double_value for e in probe.snapshot("/parameter_events")[n_events:]
+                   if e.node == "/aqm_pid_controller" for p in e.changed_parameters if p.name == "kp"]
+            assert want50["kp"] not in kps, "the restarted tuner pushed its params file's design"
+            assert "adopting that network" in tuner.output(), tuner.output()
+            assert results.generation() == 2
+            assert probe.get_parameters("/aqm_tuner", ["N"]) == {"N": 40.0}
+            # the restarted tuner designed for N = 40 (from its start-up design or cold, as the
+            # race between the two goes: the same optimum to 1e-6)
+            got = probe.get_parameters("/aqm_pid_controller", PUSHED)
+            for k in ("kp", "ki", "kd"):
+                assert got[k] == pytest.approx(want40[k], rel=1e-6)
+            assert probe.get_parameters("/aqm_pid_controller", ["design_network"]) == \
+                {"design_network": [40.0, 300.0, 0.2, 100.0]}
+            assert "N=40.0" in tuner.output()
+        finally:
+            assert tuner.stop() == 0, tuner.output()
+            assert ctl.stop() == 0

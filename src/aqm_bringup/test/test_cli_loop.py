@@ -77,9 +77,10 @@ def files(tmp_path):
 REFUSED = [
     (["--duration", "0"], "duration = 0 (the plant's 'run until stopped') is not a run"),
     (["--duration", "0.001"], "duration = 0.001 s is out of range: must be in [0.02, 10000] s"),
-    (["--duration", "1e12"], "duration = 1000000000000.0 is out of range"),   # the plant's own bound
-    (["--duration", "-1"], "duration = -1.0 is out of range: must be in [0, 1e+09]"),
-    (["--duration", "nan"], "duration = nan is not finite"),
+    # the loop's range, not the plant node's [0, 1e9] ("0 = run until stopped"), issue 18
+    (["--duration", "1e12"], "duration = 1000000000000.0 s is out of range: must be in [0.02, 10000] s"),
+    (["--duration", "-1"], "duration = -1.0 s is out of range: must be in [0.02, 10000] s"),
+    (["--duration", "nan"], "duration = nan s is out of range: must be in [0.02, 10000] s"),
     (["--duration", "abc"], "duration = 'abc' has the wrong type"),
     (["--duration", "1e999"], "duration = '1e999' has the wrong type"),   # out of double range: a string
     (["--config", "{d}/binary.yaml"], "is a binary file"),
@@ -315,3 +316,56 @@ def test_property_run_starts_or_refuses_without_starting(no_start, tmp_path, fla
     else:
         config = no_start.started[-1][0]
         assert 2 <= config.plant["duration"] / config.plant["sample_period"] <= 1e6 + 1e-6
+
+
+def test_the_report_says_which_steady_state_window_it_used(tmp_path):
+    """Issue 18, defect 9: the summary names the window and its number of samples."""
+    rc, out, err = aqm(["simulate", "--duration", "20", "--no-plot", "--transient", "12"])
+    assert rc == 0, err
+    assert "steady state over t >= 12 s, 800 samples, fixed by --transient 12" in out
+    rc, out, err = aqm(["simulate", "--duration", "20", "--no-plot", "--json"])
+    doc = strict_loads(out)
+    w = doc["window"]
+    assert w["samples"] == doc["metrics"]["window_samples"] and w["from"] == doc["metrics"]["transient_end"]
+    assert w["rule"] in ("from the 2 % settling time",
+                         "from half the run: no 2 % settling before the last quarter of the run")
+    for bad in ("-1", "20", "nan", "x"):
+        _refused(*aqm(["simulate", "--duration", "20", "--no-plot", "--transient", bad]), "--transient")
+
+
+def test_run_without_out_writes_into_the_directory_it_made(tmp_path, no_start, monkeypatch):
+    """Issue 18: the directory made before the network-namespace re-exec was left empty (the
+    re-executed run chose a new results/run-<time>); now the re-exec is told to use it."""
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = aqm(["run", "--duration", "1"])
+    assert rc == 0, err
+    made = [p for p in (tmp_path / "results").iterdir()]
+    assert len(made) == 1 and made[0].name.startswith("run-")
+    argv = no_start.reexec[0]
+    assert argv[-2:] == ["--out", str(made[0].resolve())]
+
+
+def test_a_config_without_a_node_section_says_so(tmp_path):
+    """Issue 18: a config without a tuner section ran on the tuner's built-in defaults without a word."""
+    cfg = tmp_path / "no_tuner.yaml"
+    cfg.write_text("aqm_plant:\n  ros__parameters:\n    duration: 2.0\n"
+                   "/**/aqm_pid_controller:\n  ros__parameters:\n    q_ref: 100.0\n")
+    rc, out, err = aqm(["simulate", "--config", cfg, "--no-plot", "--set", "aqm_tuner.N=40"])
+    assert rc == 0, err
+    notes = [line for line in err.splitlines() if line.startswith("note: ")]
+    assert len(notes) == 1 and "has no section for aqm_tuner" in notes[0], err
+    assert "built-in defaults (N = 40.0, C = 300.0, Tp = 0.2, q0 = 100.0, ...) and the command line's values" in notes[0]
+    rc, out, err = aqm(["simulate", "--no-plot", "--duration", "2"])     # the shipped config: no note
+    assert rc == 0 and "note:" not in err
+
+
+@pytest.mark.parametrize("args, text", [
+    (["--set", "aqm_plant.n=40"], "aqm_plant has no parameter 'n' (did you mean 'N'?)"),
+    (["--set", "aqm_tuner.tp=0.2"], "aqm_tuner has no parameter 'tp' (did you mean 'Tp'?)"),
+    (["--set", "aqm_tuner.w1_num=[0.0, 0.0]"], "w1 numerator = [0.0, 0.0] is the zero polynomial"),
+])
+def test_small_refusals_of_issue_18(tmp_path, args, text):
+    """Issue 18, item 10: no did-you-mean for a case slip; numpy reprs ([np.float64(0.0), ...])."""
+    rc, out, err = aqm(["simulate", "--no-plot", *args])
+    _refused(rc, out, err, text)
+    assert "np.float64" not in err

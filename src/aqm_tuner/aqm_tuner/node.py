@@ -15,7 +15,9 @@ restart) is :class:`aqm_tuner.push.PushBookkeeping`.
     changes; an accepted set is answered at once and designed in the worker;
   - ``~/retune`` (std_srvs/Trigger): designs for the current values, pushes
     (even with ``auto_push`` off), waits for the controller's confirmation and
-    answers with a one-line summary.
+    answers with a one-line summary; one call at a time: a call while another
+    is in progress answers at once ``success=False``, ``busy: design N in
+    progress`` (the service runs in a reentrant group, so it can).
 
 - Every design after the first warm-starts from the newest design made
   (:func:`aqm_tuner.design.design` ``previous``): for a network near the
@@ -48,12 +50,13 @@ import time
 from typing import Any, Mapping
 
 import rclpy.logging
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 
 from aqm_common.interfaces import RETUNE_SERVICE, TUNER_NODE, TUNING_RESULT_TOPIC
@@ -62,8 +65,19 @@ from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, qu
 
 from . import params as tuner_params
 from .params import DESIGN_KEYS, TUNER_PARAMS, controller_values, design_kwargs
-from .push import DESIGNED, FAILED, DesignJob, Push, PushBookkeeping, result_values
+from .push import (DESIGNED, FAILED, NETWORK_KEYS, DesignJob, Push, PushBookkeeping, adopted_network,
+                   busy_message, design_network, result_values)
 from .report import design_summary, design_table
+
+#: requests the retune service's queue holds (rclpy's default service QoS: 10)
+RETUNE_QUEUE_DEPTH = 1000
+
+
+def service_qos() -> QoSProfile:
+    """The retune service's QoS: rclpy's service default (reliable, volatile) with a deep queue."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RETUNE_QUEUE_DEPTH,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
 
 #: diagnostic levels of the result message
 _OK, _WARN, _ERROR = 0, 1, 2
@@ -77,13 +91,17 @@ class TunerNode(Node):
         self._publish_lock = threading.Lock()   # one result message at a time, always the newest state
         self._controller_seen = False
         self._missing_logged = False
+        self._reading_network = False   # the controller's design_network is being read
+        self._reading_since = 0.0
+        self._adopting = False          # the parameter change adopts the controller's network
         self._started = time.monotonic()
-        self.book = PushBookkeeping()
+        self.book = PushBookkeeping(startup_check=True)
         #: the newest design accepted (``DesignResult.to_dict()``; superseded and failed
         #: designs are not): the next design's warm start
         self._previous: dict | None = None
 
-        self._service_group = MutuallyExclusiveCallbackGroup()
+        # reentrant: a call while another waits for its design is answered at once (busy)
+        self._service_group = ReentrantCallbackGroup()
         self._io_group = ReentrantCallbackGroup()
         self.params = NodeParameters(self, TUNER_PARAMS, check=self._check, apply=self._apply)
         self.book.auto_push = self.params["auto_push"]
@@ -93,7 +111,11 @@ class TunerNode(Node):
                                                 callback_group=self._io_group)
         self._result_pub = DiagnosticPublisher(self, TUNING_RESULT_TOPIC, self.get_fully_qualified_name(),
                                                qos=latched_qos())
-        self.create_service(Trigger, RETUNE_SERVICE, self._on_retune, callback_group=self._service_group)
+        # the default service QoS keeps the last 10 requests: a burst of 50 concurrent calls lost
+        # 40 of them before any callback ran (issue 18, defect 5); a deep queue keeps every
+        # call, and each is answered (busy at once while another call's design runs)
+        self.create_service(Trigger, RETUNE_SERVICE, self._on_retune, callback_group=self._service_group,
+                            qos_profile=service_qos())
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         self._watch = self.create_timer(self.params["watch_period"], quiet_on_shutdown(self, self._on_watch),
                                         callback_group=self._io_group, clock=wall)
@@ -131,17 +153,21 @@ class TunerNode(Node):
             self._watch.timer_period_ns = int(changed["watch_period"] * 1e9)
             self._watch.reset()
         if any(k in DESIGN_KEYS for k in changed):
-            self._request(self.params.values, "parameter change " + ", ".join(
+            what = "adopted from the controller" if self._adopting else "parameter change"
+            self._request(self.params.values, what + " " + ", ".join(
                 f"{k}={v!r}" for k, v in changed.items()))
 
     def _request(self, values: Mapping[str, Any], why: str, force_push: bool = False) -> DesignJob:
         running = self.book.running
         job = self.book.request(values, why, force_push)
+        self._accepted(job, running)
+        return job
+
+    def _accepted(self, job: DesignJob, running: DesignJob | None) -> None:
         if running is not None:
-            self.get_logger().info(f"generation {job.generation} ({why}) supersedes the running "
+            self.get_logger().info(f"generation {job.generation} ({job.why}) supersedes the running "
                                    f"design of generation {running.generation}")
         self._publish()
-        return job
 
     # -------------------------------------------------------------- worker
     def _design_loop(self) -> None:
@@ -154,7 +180,8 @@ class TunerNode(Node):
                 return
             try:
                 result = design(**design_kwargs(job.values), previous=self._previous).to_dict()
-                target = controller_values(result, job.values)
+                target = {**controller_values(result, job.values),
+                          "design_network": design_network(job.values)}
             except Exception as exc:  # noqa: BLE001 - any failure is reported, none kills the worker
                 reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
                 if self._closing:
@@ -200,7 +227,8 @@ class TunerNode(Node):
         except Exception as exc:  # the controller went away mid-call
             reason = f"{type(exc).__name__}: {exc}"
         again = self.book.push_done(push, ok, reason)
-        gains = ", ".join(f"{k}={v:.6g}" for k, v in push.target.items())
+        gains = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v!r}"
+                          for k, v in push.target.items())
         if ok:
             self.get_logger().info(f"pushed generation {push.generation} to "
                                    f"{self._controller_name()}: {gains}")
@@ -228,6 +256,16 @@ class TunerNode(Node):
         if not self._controller_seen:
             self._controller_seen = True
             self.get_logger().info(f"controller {self._controller_name()} is available")
+        if self.book.startup_check_pending:
+            # one read at a time; a read without an answer (the controller went away) is
+            # given up after push_timeout and made again
+            if (not self._reading_network
+                    or time.monotonic() - self._reading_since > self.params["push_timeout"]):
+                self._reading_network = True
+                self._reading_since = time.monotonic()
+                self._controller.get_parameters(
+                    ["design_network"], callback=quiet_on_shutdown(self, self._on_design_network))
+            return
         expired = self.book.expire_push(self.params["push_timeout"])
         if expired is not None:
             self.get_logger().error(f"push of generation {expired.generation} to "
@@ -239,6 +277,39 @@ class TunerNode(Node):
         if token is not None:
             self._controller.get_parameters(
                 token[1], callback=quiet_on_shutdown(self, lambda f: self._on_controller_params(f, token)))
+
+    def _on_design_network(self, future) -> None:
+        """Before the first push: adopt the network the controller's gains were designed for
+        when it is not the tuner's own (a retune at run time, before this tuner started)."""
+        self._reading_network = False
+        try:
+            value = parameter_value_to_python(future.result().values[0])
+        except Exception:  # the controller went away mid-call: the next watch reads again
+            return
+        own = self.params.values
+        adopt = adopted_network(value, own)
+        if adopt is None:
+            self.book.startup_checked(adopt=False)
+            self._try_push()
+            return
+        theirs = ", ".join(f"{k}={v!r}" for k, v in adopt.items())
+        mine = ", ".join(f"{k}={own[k]!r}" for k in NETWORK_KEYS)
+        self.get_logger().warning(
+            f"the controller's gains were designed for {theirs} (a retune at run time), not for "
+            f"this tuner's start-up values {mine}: adopting that network instead of overwriting "
+            f"its gains (set N, C, Tp, q0 to override)")
+        self.book.startup_checked(adopt=True)
+        self._adopting = True
+        try:
+            result = self.set_parameters_atomically([Parameter(k, value=v) for k, v in adopt.items()])
+        finally:
+            self._adopting = False
+        if not result.successful:
+            reason = result.reason
+            self.get_logger().error(f"cannot adopt the controller's network ({reason}): pushing "
+                                    f"the design for {mine}")
+            self.book.cancel_adoption()
+            self._try_push()
 
     def _on_controller_params(self, future, token) -> None:
         try:
@@ -272,8 +343,16 @@ class TunerNode(Node):
 
     # ------------------------------------------------------------- service
     def _on_retune(self, request, response):
-        job = self._request(self.params.values, "retune service", force_push=True)
-        outcome = self.book.wait_settled(job.generation, self.params["push_timeout"])
+        running = self.book.running
+        job, generation = self.book.begin_retune(self.params.values)
+        if job is None:
+            response.success, response.message = False, busy_message(generation)
+            return response
+        self._accepted(job, running)
+        try:
+            outcome = self.book.wait_settled(job.generation, self.params["push_timeout"])
+        finally:
+            self.book.end_retune(job.generation)
         summary = design_summary(outcome.design) if outcome.design is not None else ""
         response.success = outcome.success
         if outcome.success:

@@ -7,8 +7,8 @@ import threading
 import pytest
 
 from aqm_common.jsonutil import dumps
-from aqm_tuner.push import (DESIGNED, DESIGNING, FAILED, PushBookkeeping, design_from_result,
-                            result_values)
+from aqm_tuner.push import (DESIGNED, DESIGNING, FAILED, PushBookkeeping, busy_message,
+                            design_from_result, result_values)
 
 VALUES = {"N": 50.0, "C": 300.0}
 T1 = {"kp": 1.0, "ki": 2.0, "kd": 3.0}
@@ -308,3 +308,61 @@ def test_result_message_carries_the_design_as_one_json_value(design):
     book.push_done(book.start_push(True), True)
     v = result_values(book.status())
     assert v["pushed"] == 1.0 and v["push_error"] == "" and v["design_error"] == ""
+
+
+def test_the_retune_service_is_busy_while_a_call_is_in_progress():
+    """Issue 18, defect 5: 50 concurrent ~/retune calls queued with no answer; now one call at a
+    time, the others answered at once with busy (nothing designed for them)."""
+    book = PushBookkeeping()
+    job, g = book.begin_retune(VALUES)
+    assert job is not None and g == job.generation == 1
+    for _ in range(49):
+        assert book.begin_retune(VALUES) == (None, 1)
+    assert book.status().generation == 1            # no request accepted for the busy calls
+    assert busy_message(1) == "busy: design 1 in progress"
+    # a parameter change is never busy: it supersedes as before
+    newer = book.request(VALUES, "parameter change N=40.0")
+    assert newer.generation == 2 and book.begin_retune(VALUES) == (None, 1)
+    book.end_retune(2)                              # not the call in progress: nothing changes
+    assert book.begin_retune(VALUES) == (None, 1)
+    book.end_retune(1)
+    job, g = book.begin_retune(VALUES)
+    assert g == job.generation == 3
+    assert job is book.take_job(0)
+
+
+def test_a_starting_tuner_pushes_nothing_before_it_read_the_controllers_network():
+    """Issue 18, defect 3: a restarted tuner re-designed for its params file and pushed over
+    the network set at run time."""
+    from aqm_tuner.push import adopted_network, design_network
+
+    own = {"N": 50.0, "C": 300.0, "Tp": 0.2, "q0": 100.0}
+    assert design_network(own) == [50.0, 300.0, 0.2, 100.0]
+    # the controller holds no design network (fresh, hand-set, an older controller) or ours
+    for value in ([0.0, 0.0, 0.0, 0.0], None, [], [1.0, 2.0], "x", [50.0, 300.0, 0.2, 100.0],
+                  [math.nan, 300.0, 0.2, 100.0]):
+        assert adopted_network(value, own) is None, value
+    assert adopted_network([40.0, 250.0, 0.3, 100.0], own) == {"N": 40.0, "C": 250.0, "Tp": 0.3,
+                                                              "q0": 100.0}
+    book = PushBookkeeping(startup_check=True)
+    job = designed(book, "start-up")
+    assert book.startup_check_pending and book.start_push(True) is None
+    assert book.read_token() is None                  # no drift re-push either
+    # adopting: the start-up design is never pushed, the adopted network's design is
+    book.startup_checked(adopt=True)
+    assert not book.startup_check_pending and book.start_push(True) is None
+    adopted = book.request({"N": 40.0}, "adopted from the controller N=40.0")
+    assert book.take_job(0) is adopted and book.designed(adopted, D2, T2)
+    push = book.start_push(True)
+    assert push.generation == adopted.generation == job.generation + 1 and push.target == T2
+    # not adopting: the start-up design is pushed once the check is done
+    book = PushBookkeeping(startup_check=True)
+    designed(book, "start-up")
+    book.startup_checked(adopt=False)
+    assert book.start_push(True).target == T1
+    # an adoption the tuner refuses falls back to its own design
+    book = PushBookkeeping(startup_check=True)
+    designed(book, "start-up")
+    book.startup_checked(adopt=True)
+    book.cancel_adoption()
+    assert book.start_push(True).target == T1
