@@ -264,6 +264,11 @@ class LinuxModel:
     def Tp(self) -> float:
         return self._Tp
 
+    #: its samples are taken on the wall clock by the data plane, which never stalls with the
+    #: node: a node that fell behind reads the samples it missed (they are real), it does not
+    #: resynchronise past them (:class:`aqm_plant.protocol.PlantProtocol`)
+    wall_clock = True
+
     # -- time ------------------------------------------------------------------------------
     def run(self, n: int) -> None:
         """Advance ``n`` steps of ``dt`` of the wall clock: wait for that sample (or that time)."""

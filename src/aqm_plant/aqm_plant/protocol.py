@@ -35,7 +35,10 @@ its reliable readers are ready and sample 0 is not lost), *running*,
   it resynchronises to the wall clock (the next sample is due now), counts the
   wall time it did not catch up (``stalls``, ``skipped_time``) and logs it once
   per stall.  Simulated time goes on from where it stopped, so the stamps stay
-  continuous and the controller sees no gap.
+  continuous and the controller sees no gap.  A model that takes its samples on
+  the wall clock itself (``model = linux``: the data plane did not stall with the
+  node) is the exception: the samples the node missed are real, and it reads
+  them, ``CATCH_UP`` per tick, instead of running behind the network from then on.
 - ``paused``: simulated time stands still and nothing is published; what was
   due (sample 0, the awaited step, the sample held by ``pause_at``) happens on
   resume.  In real time the paused wall time is not caught up.  ``pause_at``
@@ -336,7 +339,8 @@ class PlantProtocol:
         elapsed = (now - self._wall_start) * self.real_time_factor
         due = int(elapsed * 1e9 // sim.sample_period_ns)
         k = sim.t_ns // sim.sample_period_ns
-        if (due - k) * self._interval > RESYNC:
+        # a model on the wall clock (linux) took the samples the node missed: read them
+        if (due - k) * self._interval > RESYNC and not sim.wall_clock:
             self._resync(now, k)
             due = k + 1
         for _ in range(min(due - k, CATCH_UP)):

@@ -97,6 +97,12 @@ class PlantSimulator:
         return self.model.k * self.dt_ns
 
     @property
+    def wall_clock(self) -> bool:
+        """True when the model takes its samples on the wall clock itself (``model = linux``):
+        the samples a stalled node missed were taken and wait to be read."""
+        return getattr(self.model, "wall_clock", False)
+
+    @property
     def finished(self) -> bool:
         """``duration`` reached (never when ``duration`` is 0)."""
         return self.duration_ns > 0 and self.t_ns >= self.duration_ns

@@ -446,6 +446,20 @@ def test_lockstep_equals_the_in_process_loop_bit_for_bit():
     assert len(io.published) == 100
 
 
+def test_real_time_a_model_on_the_wall_clock_reads_what_it_missed():
+    """model = linux: its data plane took the samples a stalled node missed; skipping past
+    them would leave the node reading the network late by the stall from then on."""
+    proto, io, sim = make(rtf=1.0)
+    sim.model.wall_clock = True
+    proto.start(0.0)
+    proto.tick(0.0101)
+    proto.tick(5.0101)                 # 5 s stall: the missed samples are read, CATCH_UP a tick
+    assert io.stamps[-1] == (1 + CATCH_UP) * T_NS and proto.stalls == 0
+    for i in range(1, 5):
+        proto.tick(5.0101 + 0.001 * i)
+    assert io.stamps[-1] == 501 * T_NS and proto.skipped_time == 0.0
+
+
 def test_lockstep_a_stall_of_the_plant_is_no_miss():
     """Found with issue 18's fault sequence: SIGSTOP of a lockstep plant for 2 s; on SIGCONT its
     timer ran before the answer waiting in the queue and counted a miss (then held the old p)."""
