@@ -3,14 +3,17 @@
 #   C:  mean 250 packets/s, variance 50,   + pulse of period 60 s, amplitude 60 packets/s
 #   N:  mean 45 flows,      variance 30,   + pulse of period 20 s, amplitude 10 flows
 #   Tp: mean 0.8 s,         variance 0.05, + pulse of period 20 s, amplitude 0.2 s
-# ("variance" taken literally, std = sqrt(variance); noise redrawn every 0.1 s; see
-# docs/plant.md), and the controller knows C = 300 packets/s, N = 50, Tp = 0.7 s,
+# ("variance" taken literally, std = sqrt(variance); see docs/plant.md), each random value
+# held robust_resample_period = 0.1 s (Simulink's Random Number block; `aqm compare` also runs
+# the case at 5 s, where the flows are TCP connections: robustness_slow), and the controller knows C = 300 packets/s, N = 50, Tp = 0.7 s,
 # q0 = 100 packets (the paper's text; Tp = 0.7 s makes R0 = 1.03 s).
 # The sections are /**/<node>: they apply to the node in any namespace.
 /**/aqm_plant:
   ros__parameters:
     model: fluid
     scenario: paper_robustness
+    # the hold time of the random N, C, Tp [s] (docs/plant.md, "Scenarios")
+    robust_resample_period: 0.1
     buffer: 1000.0
     dt: 0.001
     sample_period: 0.01

@@ -6,7 +6,11 @@ Pure Python, no ROS::
     dq/dt = N W(t) / R(t) - C,      q held in [0, buffer]
     R(t)  = max(q(t)/C + Tp, R_MIN),  W held in [1, W_max]
 
-with ``p'`` the congestion signal of :mod:`aqm_plant.router_queue`.  The
+with ``p'`` the congestion signal of :mod:`aqm_plant.router_queue`, formed from
+``gain_scale * p`` (clamped to 1) where the router marks with ``p``: a plant whose
+linearised gain is exactly ``gain_scale`` times the fluid model's at the same q0, W0
+(the plant parameter ``fluid_gain_scale``, default 1: the paper's model; for testing a
+calibration, docs/plant.md).  The
 delayed product ``W p' / R`` is kept in one history ring (one entry per step)
 and read at ``t - R(t)`` by linear interpolation; before ``t = 0`` the history
 is the initial state.  Integration: Heun (explicit trapezoidal, second order),
@@ -26,11 +30,16 @@ class FluidModel(QueueModel):
     """The fluid model of N homogeneous flows (see the module docstring).
 
     State: ``W`` [packets], ``q`` [packets]; ``run(n)`` integrates n steps.
+    ``gain_scale`` (> 0): the flows react to ``min(gain_scale * p, 1)`` where the
+    router marks with ``p`` (1: the paper's model).
     """
 
     def __init__(self, *, N: float, C: float, Tp: float, buffer: float, dt: float,
                  q_init: float = 0.0, W_init: float = 1.0, p_init: float = 0.0,
-                 W_max: float = 1000.0) -> None:
+                 W_max: float = 1000.0, gain_scale: float = 1.0) -> None:
+        if not gain_scale > 0.0:
+            raise ValueError(f"gain_scale = {gain_scale!r} is out of range: must be > 0")
+        self.gain_scale = float(gain_scale)
         self.W = float(W_init)
         self._h: list[float] = []
         super().__init__(N=N, C=C, Tp=Tp, buffer=buffer, dt=dt, q_init=q_init,
@@ -41,8 +50,22 @@ class FluidModel(QueueModel):
 
     def _h_initial(self) -> float:
         if self.k == 0:
-            return self.W * self.p / self.R
+            return self.W * self.p_seen() / self.R
         return self._h[(self.k - 1) % self._L]
+
+    def p_seen(self) -> float:
+        """The mark probability the flows react to: ``min(gain_scale * p, 1)`` (``p`` when
+        ``gain_scale`` is 1, exactly)."""
+        ps = self.gain_scale * self.p
+        return ps if ps < 1.0 else 1.0
+
+    def _pe_initial(self) -> float:
+        return self.p_seen() if self.k == 0 else self._pe[(self.k - 1) % self._L]
+
+    def p_effective(self) -> float:
+        """The congestion signal sent now: ``p_s + (1 - p_s) * df`` with ``p_s`` = :meth:`p_seen`."""
+        ps = self.p_seen()
+        return ps + (1.0 - ps) * self.df
 
     def arrival_rate(self) -> float:
         """N W / R [packets/s]."""
@@ -54,13 +77,13 @@ class FluidModel(QueueModel):
     def observe(self) -> tuple[float, float, float, float, float, float]:
         """``(q, W, R, p, p_applied, arrival_rate)``: the same values as the base class
         computes, with R (the :attr:`R` property) evaluated once."""
-        q, W, p = self.q, self.W, self.p
+        q, W, p, ps = self.q, self.W, self.p, self.p_seen()
         R = q / self.C + self.Tp
         if R < R_MIN:
             R = R_MIN
         k = self.k
         p_applied = interpolate(self._pe, self._L, k, k - R / self.dt,
-                                p + (1.0 - p) * self.df)
+                                ps + (1.0 - ps) * self.df)
         return q, W, R, p, p_applied, self.N * W / R
 
     def run(self, n: int) -> None:
@@ -81,7 +104,7 @@ class FluidModel(QueueModel):
         N, C, Tp = self.N, self.C, self.Tp
         invC = 1.0 / C
         B, W_max = self.buffer, self.W_max
-        p = self.p
+        p = self.p_seen()        # what the flows react to (self.p when gain_scale = 1)
         omp = 1.0 - p
         W, q, k, df = self.W, self.q, self.k, self.df
         arrived, drops = self.arrived, self.drops

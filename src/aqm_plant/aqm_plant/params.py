@@ -27,7 +27,7 @@ from aqm_common.timeutil import sec_to_ns
 
 from .flows import MAX_FLOWS, MAX_MARKS_IN_FLIGHT
 from .router_queue import MAX_HISTORY_STEPS
-from .scenarios import XI_MAX, robust_range
+from .scenarios import HOLD_DEFAULT, XI_MAX, robust_range
 
 __all__ = ["PLANT_PARAMS", "RUNTIME_PARAMS", "MODELS", "SCENARIOS", "check_plant_values", "flow_options",
            "MAX_HISTORY_STEPS", "MAX_FLOWS", "MAX_MARKS_IN_FLIGHT", "N_MAX", "C_MIN", "W_MAX_MAX", "TIME_MAX"]
@@ -106,6 +106,10 @@ PLANT_PARAMS: list[ParamSpec] = [
         min=0.0, min_exclusive=True, max=60.0),
     _ro("flows_red_spacing", True, "flows model: with RED's marking codes the router spaces its marks "
         "by Floyd's count (or wait), as the packet model's queue disc, instead of independent marks"),
+    _ro("fluid_gain_scale", 1.0, "fluid model: the flows react to min(fluid_gain_scale * p, 1) where "
+        "the router marks with p, so the linearised plant's gain is fluid_gain_scale times the paper "
+        "model's at the same q0 and W0 (1 = the paper's model; a plant of known gain, for testing "
+        "`aqm calibrate`); must be 1 with the other models", min=0.01, max=100.0),
     _ro("model", "fluid", "plant model: fluid (Misra-Gong-Towsley), flows (N individual flows) or "
         "packet (N TCP flows on ns-3; needs `make ns3`)", choices=MODELS),
     # the packet model (ns-3)
@@ -151,8 +155,9 @@ PLANT_PARAMS: list[ParamSpec] = [
     *_robust("Tp", "s", 0.8, 0.05, 20.0, 0.2),
     _ro("robust_duty", 0.5, "paper_robustness: fraction of each pulse period during which the "
         "pulse is on (Simulink's default 50 %)", min=0.0, max=1.0),
-    _ro("robust_resample_period", 0.1, "paper_robustness: the noise is redrawn every this many "
-        "seconds (Simulink Random Number block default 0.1 s); a whole number of dt steps", "s",
+    _ro("robust_resample_period", HOLD_DEFAULT, "paper_robustness: the hold time of the random values: "
+        "the noise is redrawn every this many seconds (Simulink Random Number block default 0.1 s; 5 s "
+        "keeps TCP connections alive for many round trips, docs/plant.md); a whole number of dt steps", "s",
         min=0.0, min_exclusive=True, max=TIME_MAX),
 ]
 
@@ -216,6 +221,9 @@ def check_plant_values(values: Mapping[str, Any],
             for i, v in enumerate(vals):
                 if v <= 0.0:
                     raise ParameterError(f"step_{q}_values[{i}] = {v!r} is out of range: must be > 0")
+    if values["fluid_gain_scale"] != 1.0 and values["model"] != "fluid":
+        raise ParameterError(f"fluid_gain_scale = {values['fluid_gain_scale']!r} applies to the fluid "
+                             f"model only: must be 1 with model = {values['model']!r}")
     _check_flow_count(values, changed)
     _check_history(values, changed)
     if values["model"] == "packet":

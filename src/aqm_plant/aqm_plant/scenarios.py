@@ -11,7 +11,9 @@ dt steps takes effect exactly then.
   value before the first step is the plant's parameter X.
 - ``paper_robustness`` (the paper's robustness test): each quantity is
   ``mean + sqrt(variance) * xi + pulse(t)`` where ``xi`` is standard normal,
-  redrawn every ``robust_resample_period`` seconds, and the pulse is
+  redrawn every ``robust_resample_period`` seconds (the *hold time* of the random
+  values: :data:`HOLD_DEFAULT` = 0.1 s, Simulink's, by default; :data:`HOLD_PACKET`
+  = 5 s where flows are TCP connections, see :func:`churn`), and the pulse is
   ``amplitude`` during the first ``robust_duty`` fraction of each ``period``
   (a Simulink Pulse Generator with zero phase delay), then 0.  The paper says
   "variance"; it is taken literally (std = sqrt(variance)), which is also what
@@ -36,8 +38,8 @@ import numpy as np
 
 from aqm_common.timeutil import sec_to_ns
 
-__all__ = ["QUANTITIES", "LIMITS", "XI_MAX", "scenario_events", "profile", "pulse",
-           "robust_streams", "robust_range"]
+__all__ = ["QUANTITIES", "LIMITS", "XI_MAX", "HOLD_DEFAULT", "HOLD_PACKET", "scenario_events", "profile",
+           "pulse", "robust_streams", "robust_range", "churn"]
 
 QUANTITIES = ("N", "C", "Tp")
 #: lower clip of each quantity in the random scenario
@@ -45,6 +47,15 @@ LIMITS = {"N": 1.0, "C": 1.0, "Tp": 0.0}
 #: the normal noise of the random scenario is clipped to +-XI_MAX standard deviations
 XI_MAX = 6.0
 _BLOCK = 4096  # normal draws per refill of a stream
+#: the robustness scenario's hold time [s] by default (``robust_resample_period``): the sample
+#: time of Simulink's Random Number block, which the paper's figures used
+HOLD_DEFAULT = 0.1
+#: a physical hold time [s] where the flows are TCP connections (the packet and per-flow
+#: plants): with R0 = 1.2 s in the scenario, a flow that N(t) starts lives about 8 round trips
+#: (median), at least 4 (the shortest tenth), and Tp changes every 4 round trips; the pulses of N
+#: and Tp (10 s on, 10 s off) still see two draws each.  At 0.1 s the median flow lives less than
+#: a round trip, and about 30 connections start and 30 reset every second (:func:`churn`).
+HOLD_PACKET = 5.0
 
 
 def pulse(t, period: float, amplitude: float, duty: float = 0.5):
@@ -171,3 +182,32 @@ def profile(values: Mapping[str, Any], times) -> dict[str, np.ndarray]:
             out[q][j] = current[q]
     return out
 
+
+
+def churn(values: Mapping[str, Any], duration: float, step: float = 0.01) -> dict[str, float]:
+    """How fast the scenario changes the network, counted as the packet and per-flow plants run it.
+
+    Over [0, ``duration``) s sampled every ``step`` s, with N rounded to whole flows
+    (at least 1): ``flow_starts`` and ``flow_stops`` per second (connections started
+    and reset), ``median_flow_life`` [s] of the flows started during the run (those
+    still running at the end left out), ``N_changes`` and ``Tp_changes`` per second
+    (changes of the rounded N and of Tp).
+    """
+    t = np.arange(0.0, float(duration), float(step))
+    pr = profile(values, t)
+    n = np.maximum(np.round(pr["N"]), 1.0).astype(int)
+    dn = np.diff(n)
+    lives = []
+    for i in range(1, int(n.max()) + 1):        # flow i runs while round(N) >= i
+        on = n >= i
+        starts = np.flatnonzero(~on[:-1] & on[1:]) + 1
+        stops = np.flatnonzero(on[:-1] & ~on[1:]) + 1
+        for s in starts:
+            later = stops[stops > s]
+            if later.size:
+                lives.append((later[0] - s) * step)
+    return {"flow_starts": float(dn[dn > 0].sum() / duration),
+            "flow_stops": float(-dn[dn < 0].sum() / duration),
+            "median_flow_life": float(np.median(lives)) if lives else math.nan,
+            "N_changes": float(np.count_nonzero(dn) / duration),
+            "Tp_changes": float(np.count_nonzero(np.diff(pr["Tp"])) / duration)}

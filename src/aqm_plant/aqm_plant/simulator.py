@@ -75,7 +75,7 @@ class PlantSimulator:
         common = dict(buffer=v["buffer"], dt=v["dt"], q_init=v["q_init"], W_init=v["W_init"],
                       p_init=v["p_init"], W_max=v["W_max"], **network)
         if v["model"] == "fluid":
-            self.model = FluidModel(**common)
+            self.model = FluidModel(**common, gain_scale=v["fluid_gain_scale"])
         elif v["model"] == "packet":   # ns-3, loaded on first use (docs/plant.md)
             from .packet import PacketModel, packet_options
             self.model = PacketModel(**common, **packet_options(v),

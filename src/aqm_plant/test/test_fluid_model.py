@@ -88,9 +88,11 @@ def test_halving_dt_with_tail_drop():
     assert np.max(np.abs(q2 - q4)) < 0.6 * np.max(np.abs(q1 - q2))
 
 
-def measured_response(omega, eps=1e-3 * P0, dt=1e-3):
-    """dq/dp at omega from a run with p = p0 + eps sin(omega t) set at every dt step."""
-    m = nominal(dt=dt)
+def measured_response(omega, eps=1e-3 * P0, dt=1e-3, gain_scale=1.0):
+    """dq/dp at omega from a run with p = p0 + eps sin(omega t) set at every dt step (p0 / gain_scale
+    and eps / gain_scale with a gain scale: the same operating point)."""
+    m = nominal(dt=dt, gain_scale=gain_scale, p_init=P0 / gain_scale)
+    eps = eps / gain_scale
     period = 2 * math.pi / omega
     settle = max(40.0, 2 * period)                  # transients decay well within 40 s
     n_settle = int(round(settle / dt))
@@ -101,7 +103,7 @@ def measured_response(omega, eps=1e-3 * P0, dt=1e-3):
         if k >= n_settle:
             t[k - n_settle] = k * dt
             q[k - n_settle] = m.q
-        m.p = P0 + eps * math.sin(omega * k * dt)
+        m.p = P0 / gain_scale + eps * math.sin(omega * k * dt)
         m.run(1)
     # q - q0 = a sin + b cos + c = Im((a + j b) e^{j w t}) + c
     A = np.column_stack([np.sin(omega * t), np.cos(omega * t), np.ones_like(t)])
@@ -117,6 +119,36 @@ def test_frequency_response_matches_linearised_plant(omega):
     assert abs(G / H - 1.0) < 0.01
     # tighter still: a half-step lag in p or a first-order delay interpolation would show
     assert abs(G / H - 1.0) < 1e-4
+
+
+@pytest.mark.parametrize("g", [0.8, 1.3])
+def test_the_gain_scale_scales_the_linearised_gain_exactly(g):
+    """fluid_gain_scale g: the flows react to g p, so the equilibrium of q0, W0 is held by p0 / g and
+    the linearised plant is g P(s) (docs/plant.md): a plant of known gain for `aqm calibrate`."""
+    m = nominal(gain_scale=g, p_init=P0 / g)
+    m.p = P0 / g
+    m.run(60_000)
+    assert abs(m.q - Q0) < 1e-9 and abs(m.W - W0) < 1e-11
+    for omega in (0.2, 2.0):
+        assert abs(measured_response(omega, gain_scale=g) / (-g * P(omega)) - 1.0) < 1e-4
+    sim = PlantSimulator({"N": N0, "C": C0, "Tp": TP0, "fluid_gain_scale": g, "p_init": 0.1})
+    s = sim.sample()
+    assert s["p"] == 0.1 and s["p_applied"] == pytest.approx(min(g * 0.1, 1.0))   # p: the router's
+    m = nominal(gain_scale=5.0)
+    m.p = 0.5
+    assert m.p_seen() == 1.0 and m.p_effective() == 1.0                            # at most 1
+
+
+def test_the_gain_scale_is_the_fluid_models_only():
+    from aqm_common.params import ParameterError
+
+    with pytest.raises(ParameterError, match="fluid_gain_scale = 1.3 applies to the fluid model only: "
+                                             "must be 1 with model = 'flows'"):
+        PlantSimulator({"model": "flows", "fluid_gain_scale": 1.3})
+    with pytest.raises(ParameterError, match=r"fluid_gain_scale = 0.0 is out of range: must be in \[0.01, 100\]"):
+        PlantSimulator({"fluid_gain_scale": 0.0})
+    with pytest.raises(ValueError, match="gain_scale = -1.0 is out of range"):
+        nominal(gain_scale=-1.0)
 
 
 def test_queue_clamps_and_drops():

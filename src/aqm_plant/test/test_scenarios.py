@@ -8,7 +8,7 @@ import pytest
 
 from aqm_common.params import ParameterError, resolve
 from aqm_plant.params import PLANT_PARAMS, check_plant_values
-from aqm_plant.scenarios import profile, pulse, scenario_events
+from aqm_plant.scenarios import HOLD_DEFAULT, HOLD_PACKET, churn, profile, pulse, scenario_events
 from aqm_plant.simulator import PlantSimulator
 
 
@@ -134,3 +134,31 @@ def test_robustness_seeded_and_independent_of_reading_pattern():
     prof = profile(v, out["t"])
     for q in ("N", "C", "Tp"):
         assert np.array_equal(out[q], prof[q])
+
+
+def test_churn_counts_the_connections_a_scenario_starts_and_resets():
+    """N 40 -> 45 at 10 s -> 42 at 20 s over 30 s: 5 starts, 3 resets, the three flows stopped lived
+    10 s (the two still running are not counted), two changes of N, one of Tp."""
+    v = resolve(PLANT_PARAMS, {"scenario": "steps", "N": 40.0, "step_N_times": [10.0, 20.0],
+                               "step_N_values": [45.0, 42.0], "step_Tp_times": [15.0], "step_Tp_values": [0.5]})
+    got = churn(v, 30.0)
+    assert got == {"flow_starts": pytest.approx(5 / 30), "flow_stops": pytest.approx(3 / 30),
+                   "median_flow_life": pytest.approx(10.0), "N_changes": pytest.approx(2 / 30),
+                   "Tp_changes": pytest.approx(1 / 30)}
+
+
+def test_the_hold_time_of_the_robustness_scenario():
+    """robust_resample_period is the hold time: the noise changes only at its multiples (and the
+    pulses at their edges); at HOLD_PACKET the flows started live many round trips (R0 = 1.2 s),
+    at the default they do not (the numbers in docs/results.md and docs/plant.md)."""
+    assert (HOLD_DEFAULT, HOLD_PACKET) == (0.1, 5.0)
+    assert dict((s.name, s.default) for s in PLANT_PARAMS)["robust_resample_period"] == HOLD_DEFAULT
+    base = resolve(PLANT_PARAMS, {"scenario": "paper_robustness", "seed": 1})
+    slow = {**base, "robust_resample_period": HOLD_PACKET}
+    for t_ns, _ in itertools.islice(scenario_events(slow), 60):   # pulse edges: N, Tp every 10 s, C 30 s
+        t = t_ns / 1e9
+        assert t % HOLD_PACKET == 0 or t % 10 == 0 or t % 30 == 0, t
+    fast, slow_c = churn(base, 200.0), churn(slow, 200.0)
+    assert fast["flow_starts"] > 25 and fast["median_flow_life"] < 1.2
+    assert slow_c["flow_starts"] < 1.0 and slow_c["median_flow_life"] >= 8 * 1.2 * 0.99
+    assert slow_c["Tp_changes"] == pytest.approx(1 / HOLD_PACKET, rel=0.05)
