@@ -24,6 +24,8 @@ VERBS = {
     "simulate": ("aqm_bringup.cli_loop", "closed loop in-process (plant model + control law), metrics"),
     "run": ("aqm_bringup.cli_loop", "closed loop over ROS: three nodes, MCAP recording, metrics, plots"),
     "compare": ("aqm_bringup.compare", "the seed's comparison: controllers x plants x seeds, table, figures, docs"),
+    "calibrate": ("aqm_bringup.calibrate", "the plant's gain, delay and noise measured in closed loop: "
+                  "calibration file, Bode figure"),
     "validate": ("aqm_bringup.validate", "fluid and per-flow models against packet-level TCP: table, figures, docs"),
 }
 
