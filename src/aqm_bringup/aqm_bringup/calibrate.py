@@ -50,7 +50,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from aqm_common.interfaces import CONTROLLER_NODE, PLANT_NODE, TUNER_NODE
+from aqm_common.interfaces import PLANT_NODE, TUNER_NODE
 from aqm_common.jsonutil import dumps
 from aqm_common.params import ParameterError, ParamSpec, validate
 from aqm_common.text import fmt, table
@@ -544,7 +544,7 @@ def _summary(c) -> str:
         f"p0 / p = {est(eq['gain_factor'])} (ratio to the fit's: {c.gain_factor.value / eq['gain_factor'].value:.3f})",
         f"   queue noise: noise_rms {est(c.noise_rms, ' packets', 1.0, '.3g')} (white-equivalent at the "
         f"{c.sample_period:g} s samples), the residual's rms {c.queue_rms:.3g} packets",
-        f"   design values: " + ", ".join(f"--{k.replace('_', '-')} {v:.4g}" for k, v in c.design_values().items()),
+        "   design values: " + ", ".join(f"--{k.replace('_', '-')} {v:.4g}" for k, v in c.design_values().items()),
     ]
     clamped = c.experiment.get("clamped_samples", 0)
     if clamped:

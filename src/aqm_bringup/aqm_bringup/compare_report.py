@@ -1,7 +1,8 @@
 """What ``aqm compare`` shows: the tables, the paper's claims checked, the figures, docs/results.md.
 
-Everything here is made from a :class:`aqm_bringup.compare.CompareResult` (the
-cells' results; nothing is simulated here), so changing a table or the text
+Everything here is made from a :class:`aqm_bringup.compare_defs.CompareResult` (the
+cells' results; nothing is simulated here; this module reads the definitions of
+:mod:`aqm_bringup.compare_defs` and never imports the sweep), so changing a table or the text
 of the document does not invalidate the cached cells.  Every number in the
 document comes from the result or from the design rules; the prose that
 depends on an outcome is chosen by that outcome.
@@ -20,7 +21,8 @@ import numpy as np
 
 from aqm_common.text import fmt
 
-from .compare import CASES, COLUMNS, ENTRIES, PAPER_NOMINAL, CompareResult
+from .closed_loop import PAPER_NOMINAL
+from .compare_defs import CASES, COLUMNS, ENTRIES, CompareResult
 
 PAPER_TP = PAPER_NOMINAL[2]
 
@@ -186,6 +188,16 @@ def claims(res: CompareResult) -> list[Claim]:
 
 
 # ---------------------------------------------------------------------------- figures
+def _robustness_cases(res: CompareResult) -> list[str]:
+    return [c for c in res.cases if CASES[c].kind == "robustness"]
+
+
+def _suffix(case: str) -> str:
+    """The figure names' suffix of a case: '' for the paper's two, '_slow' for robustness_slow."""
+    kind = CASES[case].kind
+    return "" if case == kind else case[len(kind):] if case.startswith(kind) else f"_{case}"
+
+
 def _colours(n: int):
     import matplotlib
 
@@ -237,14 +249,18 @@ def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str =
         fig.savefig(directory / f"{prefix}step.png", dpi=100)
         plt.close(fig)
         written.append(directory / f"{prefix}step.png")
-    if "robustness" in res.cases:
-        n = len(res.entries)
+    for case in _robustness_cases(res):
+        suffix = _suffix(case)
+        hold = res.scenarios.get(case, {}).get("hold")
+        held = f", values held {hold:g} s" if hold is not None else ""
+        entries = [e for e in res.entries if ENTRIES[e].applies(case)]
+        n = len(entries)
         cols = 3
         rows = math.ceil(n / cols)
         fig, axes = plt.subplots(rows, cols, figsize=(15, 2.6 * rows), squeeze=False, sharex=True, sharey=True)
-        for ax, e in zip(axes.flat, res.entries):
+        for ax, e in zip(axes.flat, entries):
             for i, plant in enumerate(res.plants):
-                tr = res.traces.get(("robustness", e, plant, seed))
+                tr = res.traces.get((case, e, plant, seed))
                 if tr:
                     ax.plot(tr["t"], tr["q"], lw=0.7, color=f"C{i}", label=names.get(plant, plant))
             ax.axhspan(50, 140, color="C2", alpha=0.08)
@@ -260,9 +276,9 @@ def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str =
         axes[0, 0].legend(fontsize=7, loc="upper right")
         for ax in axes[:, 0]:
             ax.set_ylabel("q [packets]")
-        fig.suptitle(f"the paper's robustness scenario (seed {seed}); shaded: [50, 140] packets")
-        written.append(_save(plt, fig, directory / f"{prefix}robustness.png"))
-        tr = next((res.traces[k] for k in sorted(res.traces) if k[0] == "robustness" and k[3] == seed
+        fig.suptitle(f"the paper's robustness scenario{held} (seed {seed}); shaded: [50, 140] packets")
+        written.append(_save(plt, fig, directory / f"{prefix}robustness{suffix}.png"))
+        tr = next((res.traces[k] for k in sorted(res.traces) if k[0] == case and k[3] == seed
                    and {"N", "C", "Tp"} <= set(res.traces[k])), None)
         if tr:
             fig, axes = plt.subplots(3, 1, figsize=(9, 6.5), sharex=True)
@@ -271,8 +287,8 @@ def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str =
                 ax.set_ylabel(label)
                 ax.grid(True, alpha=0.3)
             axes[-1].set_xlabel("time [s]")
-            fig.suptitle(f"the robustness scenario's network (seed {seed})")
-            written.append(_save(plt, fig, directory / f"{prefix}scenario.png"))
+            fig.suptitle(f"the robustness scenario's network{held} (seed {seed})")
+            written.append(_save(plt, fig, directory / f"{prefix}scenario{suffix}.png"))
     return written
 
 
@@ -534,6 +550,7 @@ def _discussion(res: CompareResult) -> list[str]:
                 f"{_g(_info(res, 'example', 'optimum', 'design_psi'))}; and the decay rate is certified on "
                 "the two networks named, not on those between them.")
         out += [text, ""]
+    out += _hold_discussion(res)
     if "packet" in res.plants and "example" in res.cases:
         ex = [e for e in ("optimum", "paper_optimum") if has("example", e)]
         rises = [m("example", e, "rise_time", "packet") for e in res.designs["example"]]
@@ -571,6 +588,76 @@ def _discussion(res: CompareResult) -> list[str]:
                 "fluid and the per-flow plants the ranking by ISE is compared in the claims above "
                 "(Kendall's tau).", ""]
     return out
+
+
+def _hold_text(res: CompareResult) -> list[str]:
+    """Why the robustness scenario is also run with its random values held longer (the numbers from
+    the scenario itself, :func:`aqm_plant.scenarios.churn`, averaged over the seeds)."""
+    fast, slow = res.scenarios.get("robustness"), res.scenarios.get("robustness_slow")
+    if not slow:
+        return []
+    N, C, Tp = res.networks["robustness_slow"]["real"]
+    R0 = res.networks["robustness_slow"]["nominal"][3] / C + Tp
+    text = ("**Why a second hold time.** The paper does not say how often its random N, C and Tp change; "
+            f"its figures were made with Simulink's Random Number block, whose sample time is "
+            f"{_g(fast['hold'] if fast else 0.1)} s, and the `robustness` case holds each draw that long. In "
+            "the fluid model that is harmless: N is a real number, a change of N a change of the arrival "
+            "rate. Where the flows are TCP connections (the per-flow and packet plants) every change of N "
+            "starts or resets connections")
+    if fast:
+        text += (f": at {_g(fast['hold'])} s, {_g(fast['flow_starts'])} connections start and "
+                 f"{_g(fast['flow_stops'])} are reset every second, the median flow started lives "
+                 f"{_g(fast['median_flow_life'])} s, {_g(fast['median_flow_life'] / R0, '.2g')} of a round trip "
+                 f"(R0 = q0/C + Tp = {_g(R0)} s at the scenario's means), and Tp steps "
+                 f"{_g(fast['Tp_changes'])} times a second")
+    text += (". A flow that lives less than a round trip never leaves slow start: it cannot fill the "
+             "link, whatever the AQM does, and its handshakes and resets are packets the queue counts. "
+             f"Here every draw is held {_g(slow['hold'])} s, chosen so that the flows live many round trips "
+             f"and Tp changes no faster than a round trip: {_g(slow['flow_starts'])} connections start and "
+             f"{_g(slow['flow_stops'])} are reset per second, the median flow started lives "
+             f"{_g(slow['median_flow_life'])} s ({_g(slow['median_flow_life'] / R0, '.2g')} round trips), Tp "
+             f"changes every {_g(1 / slow['Tp_changes'] if slow['Tp_changes'] else math.inf)} s "
+             f"({_g(1 / slow['Tp_changes'] / R0 if slow['Tp_changes'] else math.inf, '.2g')} round trips), "
+             f"and each {_g(slow['pulse_period'] * slow['duty'])} s that a pulse of N or Tp is on or off "
+             f"still holds {_g(slow['pulse_period'] * slow['duty'] / slow['hold'], '.2g')} draws. The "
+             "controllers are the robustness scenario's (a design does not know the hold time); "
+             "`robust_resample_period` sets it (docs/plant.md).")
+    return [text]
+
+
+def _hold_discussion(res: CompareResult) -> list[str]:
+    """The two hold times side by side on the connection-level plants, from the tables."""
+    if not {"robustness", "robustness_slow"} <= set(res.cases):
+        return []
+    plants = [p for p in ("packet", "flows") if p in res.plants]
+    if not plants:
+        return []
+    hf, hs = res.scenarios["robustness"]["hold"], res.scenarios["robustness_slow"]["hold"]
+
+    def best(case: str, plant: str) -> str | None:
+        vals = {e: _m(res, case, e, plant, "ise_after") for e in res.designs.get(case, {})}
+        vals = {e: v for e, v in vals.items() if math.isfinite(v)}
+        return min(vals, key=vals.get) if vals else None
+
+    parts = []
+    for p in plants:
+        bits = []
+        for e in ("optimum", "paper_optimum_known", "red"):
+            if e in res.designs.get("robustness_slow", {}) and e in res.designs.get("robustness", {}):
+                bits.append(f"{ENTRIES[e].label}: median queue {_g(_m(res, 'robustness_slow', e, p, 'q_p50'))} "
+                            f"packets (at {_g(hf)} s: {_g(_m(res, 'robustness', e, p, 'q_p50'))}), utilisation "
+                            f"{_g(_m(res, 'robustness_slow', e, p, 'utilisation'), '.3f')} "
+                            f"({_g(_m(res, 'robustness', e, p, 'utilisation'), '.3f')}), timeouts "
+                            f"{_g(_m(res, 'robustness_slow', e, p, 'timeouts'))} "
+                            f"({_g(_m(res, 'robustness', e, p, 'timeouts'))})")
+        b_slow, b_fast = best("robustness_slow", p), best("robustness", p)
+        text = f"on the {p} plant, " + "; ".join(bits) if bits else f"on the {p} plant"
+        if b_slow and b_fast:
+            text += (f"; the lowest ISE after the transient: {ENTRIES[b_slow].label} at {_g(hs)} s, "
+                     f"{ENTRIES[b_fast].label} at {_g(hf)} s")
+        parts.append(text)
+    return [f"**The two hold times.** With the random values held {_g(hs)} s instead of {_g(hf)} s, "
+            + "; ".join(parts) + ".", ""]
 
 
 def _baselines_section(res: CompareResult) -> list[str]:
@@ -660,7 +747,8 @@ the set point q0 = 100 packets: rise time 10 % -> 90 % of the step from the empt
 2 % settling time, the first time after which |q − q0| stays within 2 packets (`-` if it never
 does, or only in the last quarter of the run); overshoot [% of the step]; ISE, the integral of
 (q − q0)² over the whole run [packets² s]. After the transient (a fixed time, the same for every
-controller): the queue's p5/p50/p95 [packets], the median queueing delay q/C(t) [s], the mean
+controller): the ISE over that part of the run alone [packets² s] (the start from the empty queue
+is slow start on the packet plant, which no law controls), the queue's p5/p50/p95 [packets], the median queueing delay q/C(t) [s], the mean
 utilisation, the congestion signals (marks + drops) per packet arriving at the queue (the
 per-flow and packet plants count marks, the fluid model's marks are ∫ p·arrival dt); drops over
 the run; retransmission timeouts where the plant reports them (`-`: the fluid and per-flow
@@ -693,12 +781,15 @@ def document(res: CompareResult, *, figures: Sequence[str], command: str, versio
     out.append("")
     figs = {f.rsplit("/", 1)[-1]: f for f in figures}
     for case in res.cases:
-        out += [f"## {'The paper' + chr(39) + 's example' if case == 'example' else 'The robustness scenario'}",
-                "", CASES[case].title[0].upper() + CASES[case].title[1:] + ".", "",
-                "Controllers (gains in 1/packet, 1/(packet s), s/packet):", "", design_table(res, case), "",
+        title = {"example": "The paper's example", "robustness": "The robustness scenario",
+                 "robustness_slow": "The robustness scenario at the physical hold time"}.get(case, case)
+        out += [f"## {title}", "", CASES[case].title[0].upper() + CASES[case].title[1:] + ".", ""]
+        if case == "robustness_slow":
+            out += _hold_text(res) + [""]
+        out += ["Controllers (gains in 1/packet, 1/(packet s), s/packet):", "", design_table(res, case), "",
                 "Closed loop (mean ± spread over the seeds):", "", results_table(res, case), ""]
         names = (["results_step.png"] if case == "example"
-                 else ["results_robustness.png", "results_scenario.png"])
+                 else [f"results_robustness{_suffix(case)}.png", f"results_scenario{_suffix(case)}.png"])
         for n in names:
             if n in figs:
                 out += [f"![{n}]({figs[n]})", ""]

@@ -18,7 +18,7 @@ __all__ = ["RUN_METRIC_UNITS", "run_metrics", "plant_loop", "loop_cell"]
 
 #: units of :func:`run_metrics` beyond :data:`aqm_bringup.metrics.METRIC_UNITS`
 RUN_METRIC_UNITS = {"qdelay_p50": "s", "qdelay_p95": "s", "signal_rate": "signals/packet",
-                    "signals": "signals", "timeouts": "events"}
+                    "signals": "signals", "timeouts": "events", "ise_after": "packets^2 s"}
 
 
 def run_metrics(trace, q_ref: float, *, transient_end: float | None = None) -> dict[str, float]:
@@ -38,6 +38,8 @@ def run_metrics(trace, q_ref: float, *, transient_end: float | None = None) -> d
       marks sum_k p_k A_k dt_k (p_k in force over the sample, A_k the arrival
       rate); arrivals sum_k A_k dt_k;
     - ``signals``: the count of those signals;
+    - ``ise_after`` [packets^2 s]: the ISE of loop_metrics over the intervals that start at or
+      after the transient's end (the start-up overshoot, slow start on the packet plant, left out);
 
     and over the whole run ``timeouts`` (retransmission timeouts, where the plant
     reports them: NaN otherwise) and ``drops`` (as loop_metrics).
@@ -58,6 +60,8 @@ def run_metrics(trace, q_ref: float, *, transient_end: float | None = None) -> d
     if np.count_nonzero(after) < 2:
         after = t >= t[0] + 0.5 * (t[-1] - t[0])
     idx = np.flatnonzero(after)
+    w = idx[idx < t.size - 1]                          # intervals [t_k, t_k+1) after the transient
+    m["ise_after"] = float(np.sum((q[w] - q_ref) ** 2 * np.diff(t)[w]))
     C = col("C")
     if C is not None:
         d = q[idx] / C[idx]

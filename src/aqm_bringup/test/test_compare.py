@@ -175,3 +175,37 @@ def test_the_robust_entry_designs_over_the_case_box():
     assert out["values"]["law"] == "pid" and out["info"]["rule"].startswith("min worst-case Psi")
     assert math.isfinite(out["info"]["design_psi"]) and out["info"]["design_psi"] > 0
     assert out["info"]["stable_nominal"] and out["info"]["stable_real"]
+
+
+def test_the_robustness_case_runs_at_both_hold_times(tmp_path, capsys):
+    """`robustness_slow` is the robustness scenario with its random values held HOLD_PACKET s: the
+    same controllers (one design cell for both cases), other runs; the ISE after the transient is
+    part of every row."""
+    out = tmp_path / "cmp"
+    argv = ["compare", "--cases", "robustness,robustness_slow", "--laws", "red", "--plants", "fluid",
+            "--seeds", "1", "--duration", "12", "--transient", "6", "--out", str(out), "--workers", "1",
+            "--json", "--no-plot"]
+    assert main(argv) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["scenarios"]["robustness"]["hold"] == 0.1 and got["scenarios"]["robustness_slow"]["hold"] == 5.0
+    assert got["scenarios"]["robustness"]["flow_starts"] > 10 * got["scenarios"]["robustness_slow"]["flow_starts"]
+    assert got["designs"]["robustness"]["red"] == got["designs"]["robustness_slow"]["red"]
+    specs = [json.loads(f.read_text())["spec"] for f in (out / "cells").glob("*.json")]
+    holds = sorted(s["values"]["aqm_plant"]["robust_resample_period"] for s in specs if "values" in s)
+    assert holds == [0.1, 5.0] and sum("entry" in s for s in specs) == 1       # one design cell
+    fast, slow = (next(r["metrics"] for r in got["rows"] if r["case"] == c) for c in ("robustness", "robustness_slow"))
+    assert fast["ise"]["mean"] != slow["ise"]["mean"]
+    for m in (fast, slow):
+        assert 0 < m["ise_after"]["mean"] < m["ise"]["mean"]
+
+
+def test_the_report_only_reads_the_shared_definitions():
+    """compare_report imports compare_defs (cases, catalogue, result types), never the sweep."""
+    code = ("import sys, aqm_bringup.compare_report; "
+            "print(sorted(m for m in sys.modules if m.startswith('aqm_bringup.compare')))")
+    import subprocess
+    import sys
+
+    mods = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                     check=True).stdout.replace("'", '"'))
+    assert mods == ["aqm_bringup.compare_defs", "aqm_bringup.compare_report"]
