@@ -210,7 +210,7 @@ def plan_experiment(options: Mapping[str, Any], overrides: Sequence = ()) -> Pla
     rule = (f"the tuner's design for N = {op.N:g}, C = {op.C:g}, Tp = {op.Tp:g}, q0 = {op.q0:g} "
             f"(T = {T:g} s), its gains x {scale:.4g}")
     z = 2.0 * op.N / (op.R0 ** 2 * op.C)
-    period = opts["period"] or max(round(10.0 * math.pi / z), 1.0)
+    period = float(opts["period"] or max(round(10.0 * math.pi / z), 1.0))
     n = int(round(period / T))
     if abs(n * T - period) > 1e-9 * period:
         raise ParameterError(f"--period = {period!r} s is not a whole number of sample_period = {T:g} s")
@@ -356,6 +356,7 @@ def plot_calibration(calibrations: Sequence, path: str | os.PathLike) -> Path:
     fluid = plant_response(op, w, hold=first.hold)
     ax_m.loglog(w, np.abs(fluid), "k-", lw=1.4, label="fluid model (the tuner's linearisation)")
     ax_p.semilogx(w, np.degrees(np.unwrap(np.angle(fluid))), "k-", lw=1.4)
+    mags, phases = [np.abs(fluid)], [np.degrees(np.unwrap(np.angle(fluid)))]
     for i, c in enumerate(calibrations):
         colour = f"C{i}"
         frf = c.frequency_response
@@ -371,16 +372,22 @@ def plot_calibration(calibrations: Sequence, path: str | os.PathLike) -> Path:
                           f"{c.pole_fit['pole_factor'].value:.3g}")
         ax_p.semilogx(w, phase_deg(fit, fluid), "--", color=colour, lw=1.1)
         ax_p.semilogx(w, phase_deg(pole, fluid), ":", color=colour, lw=1.1)
+        mags += [np.abs(fit), np.abs(pole)]
+        phases += [phase_deg(fit, fluid), phase_deg(pole, fluid)]
         mag = np.abs(frf.response)
         m_lo, m_hi = frf.magnitude_interval()
         ref = plant_response(op, frf.omega, hold=c.hold)
         ph = phase_deg(frf.response, ref)
         p_lo, p_hi = frf.phase_interval()
         half = np.degrees(0.5 * (p_hi - p_lo))
-        ax_m.errorbar(frf.omega, mag, yerr=[mag - np.maximum(m_lo, 1e-9 * mag), m_hi - mag], fmt="o",
+        x = frf.omega * (1.0 + 0.04 * i)          # side by side where calibrations share the lines
+        ax_m.errorbar(x, mag, yerr=[mag - np.maximum(m_lo, 1e-3 * mag), m_hi - mag], fmt="o",
                       color=colour, ms=4, capsize=3,
                       label=f"{c.model}: measured ({frf.periods} periods, 95 % intervals)")
-        ax_p.errorbar(frf.omega, ph, yerr=half, fmt="o", color=colour, ms=4, capsize=3)
+        ax_p.errorbar(x, ph, yerr=half, fmt="o", color=colour, ms=4, capsize=3)
+    # the axes follow the models; an interval wider than that is cut at the edge
+    ax_m.set_ylim(0.3 * min(float(m.min()) for m in mags), 3.0 * max(float(m.max()) for m in mags))
+    ax_p.set_ylim(min(float(p.min()) for p in phases) - 60.0, max(float(p.max()) for p in phases) + 60.0)
     N, C, Tp, q0 = first.network
     ax_m.set_title(f"P(jw) from p to q: N = {N:g}, C = {C:g} packets/s, Tp = {Tp:g} s, q0 = {q0:g} packets")
     ax_m.set_ylabel("|P| [packets per unit of p]")

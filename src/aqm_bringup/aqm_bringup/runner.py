@@ -81,6 +81,7 @@ def execute_cell(fn_path: str, spec: dict) -> dict:
 #: a change there keeps the cache; bump CELL_FORMAT when execute_cell's result changes
 CODE_PACKAGES = ("aqm_common", "aqm_plant", "aqm_pid_controller", "aqm_tuner", "aqm_bringup")
 NOT_IN_RESULTS = ("runner.py", "compare_report.py", "loop_figures.py", "tuning_figures.py", "cli.py",
+                  "calibrate.py",
                   "cli_design.py", "cli_loop.py", "orchestrate.py", "processes.py", "recorder.py",
                   # the ROS adapters and the push bookkeeping: the cells run the loops in-process
                   "node.py", "push.py")

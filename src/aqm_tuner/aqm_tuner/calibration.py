@@ -53,12 +53,8 @@ RANGES = {
     "queue_rms": (0.0, 1e6, "packets", "rms of the queue's residual"),
     "sample_period": (1e-4, 10.0, "s", "sample period of the experiment"),
     "relative_rms": (0.0, 1.0, "", "excitation rms / equilibrium p"),
-    "amplitude": (0.0, 1.0, "", "cosine amplitude of a line, in units of p"),
     "p_mean": (0.0, 1.0, "", "mean marking probability at the equilibrium"),
     "q_mean": (0.0, 1e9, "packets", "mean queue at the equilibrium"),
-    "response": (-1e12, 1e12, "packets", "real or imaginary part of P(j omega)"),
-    "std": (0.0, 1e12, "packets", "standard error of P(j omega)"),
-    "omega": (0.0, 1e6, "rad/s", "excited frequency"),
     "seconds": (0.0, 1e9, "s", "a duration of the experiment"),
 }
 

@@ -39,7 +39,7 @@ high-frequency gain at gain_factor * pole_factor times the fluid one.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from statistics import NormalDist
 from typing import Mapping, Sequence
 
