@@ -80,8 +80,9 @@ FLAGS = {s.name: s for s in [
 ]}
 #: the longest experiment, in samples
 MAX_SAMPLES = 10_000_000
-#: the network flags (the tuner's parameter specs)
+#: the network flags (the tuner's parameter specs) and their defaults: the paper's real plant
 NETWORK_FLAGS = ("N", "C", "Tp", "q0")
+NETWORK_DEFAULTS = {"N": 40.0, "C": 250.0, "Tp": 0.3, "q0": 100.0}
 
 
 # ---------------------------------------------------------------------------- the data side
@@ -203,7 +204,7 @@ def plan_experiment(options: Mapping[str, Any], overrides: Sequence = ()) -> Pla
     except ValueError as exc:
         raise ParameterError(f"{exc} (the network of aqm calibrate)") from None
     op = lm.op
-    ctl, design = tuned_controller_values(config)
+    ctl, _ = tuned_controller_values(config)
     scale = opts["pid_scale"]
     for k in ("kp", "ki", "kd"):
         ctl[k] = float(ctl[k]) * scale
@@ -409,11 +410,10 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     from aqm_tuner.params import TUNER_PARAMS
 
     specs = {s.name: s for s in TUNER_PARAMS}
-    defaults = {"N": 40.0, "C": 250.0, "Tp": 0.3, "q0": 100.0}
     g = p.add_argument_group("the network (the plant runs it, the tuner designs for it, the fluid model "
                              "is compared with it)")
     for k in NETWORK_FLAGS:
-        g.add_argument(f"--{k}", metavar="X", help=f"{specs[k].describe()} (default {defaults[k]:g})")
+        g.add_argument(f"--{k}", metavar="X", help=f"{specs[k].describe()} (default {NETWORK_DEFAULTS[k]:g})")
     p.add_argument("--model", metavar="NAME",
                    help="plant model: packet (default when ns-3 is installed), flows (the default "
                         "otherwise), fluid")
@@ -465,12 +465,11 @@ def _options(args) -> dict[str, Any]:
     from aqm_tuner.params import TUNER_PARAMS
 
     specs = {s.name: s for s in TUNER_PARAMS}
-    defaults = {"N": 40.0, "C": 250.0, "Tp": 0.3, "q0": 100.0}
     out: dict[str, Any] = {}
     errors = []
     for k in NETWORK_FLAGS:
         try:
-            out[k] = float(_read(getattr(args, k), ParamSpec(k, defaults[k], specs[k].description,
+            out[k] = float(_read(getattr(args, k), ParamSpec(k, NETWORK_DEFAULTS[k], specs[k].description,
                                                               specs[k].unit, min=specs[k].min,
                                                               min_exclusive=specs[k].min_exclusive),
                                  f"--{k}"))
@@ -548,7 +547,7 @@ def _summary(c) -> str:
         f"{est(pf['pole_factor'])}, extra_delay {est(pf['extra_delay'], ' ms', 1e3, '.3g')}, chi2 / dof = "
         f"{pf['chi2']:.4g} / {pf['dof']}",
         f"   from the equilibrium: p = {eq['p_mean']:.4g} holds q = {eq['q_mean']:.4g} packets: gain factor "
-        f"p0 / p = {est(eq['gain_factor'])} (ratio to the fit's: {c.gain_factor.value / eq['gain_factor'].value:.3f})",
+        f"p0 / p = {est(eq['gain_factor'])} (the fit's / this: {c.gain_factor.value / eq['gain_factor'].value:.3f})",
         f"   queue noise: noise_rms {est(c.noise_rms, ' packets', 1.0, '.3g')} (white-equivalent at the "
         f"{c.sample_period:g} s samples), the residual's rms {c.queue_rms:.3g} packets",
         "   design values: " + ", ".join(f"--{k.replace('_', '-')} {v:.4g}" for k, v in c.design_values().items()),

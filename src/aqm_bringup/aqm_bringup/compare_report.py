@@ -639,25 +639,32 @@ def _hold_discussion(res: CompareResult) -> list[str]:
         vals = {e: v for e, v in vals.items() if math.isfinite(v)}
         return min(vals, key=vals.get) if vals else None
 
-    parts = []
+    parts, wider = [], []
     for p in plants:
         bits = []
         for e in ("optimum", "paper_optimum_known", "red"):
             if e in res.designs.get("robustness_slow", {}) and e in res.designs.get("robustness", {}):
-                bits.append(f"{ENTRIES[e].label}: median queue {_g(_m(res, 'robustness_slow', e, p, 'q_p50'))} "
-                            f"packets (at {_g(hf)} s: {_g(_m(res, 'robustness', e, p, 'q_p50'))}), utilisation "
-                            f"{_g(_m(res, 'robustness_slow', e, p, 'utilisation'), '.3f')} "
-                            f"({_g(_m(res, 'robustness', e, p, 'utilisation'), '.3f')}), timeouts "
-                            f"{_g(_m(res, 'robustness_slow', e, p, 'timeouts'))} "
-                            f"({_g(_m(res, 'robustness', e, p, 'timeouts'))})")
-        b_slow, b_fast = best("robustness_slow", p), best("robustness", p)
+                v = {k: (_m(res, "robustness_slow", e, p, k), _m(res, "robustness", e, p, k))
+                     for k in ("q_p50", "q_p5", "q_p95", "utilisation", "timeouts")}
+                wider.append(v["q_p95"][0] - v["q_p5"][0] > v["q_p95"][1] - v["q_p5"][1])
+                bits.append(f"{ENTRIES[e].label}: median queue {_g(v['q_p50'][0])} ({_g(v['q_p50'][1])}) packets, "
+                            f"p5–p95 {_g(v['q_p5'][0])}–{_g(v['q_p95'][0])} ({_g(v['q_p5'][1])}–"
+                            f"{_g(v['q_p95'][1])}), utilisation {_g(v['utilisation'][0], '.3f')} "
+                            f"({_g(v['utilisation'][1], '.3f')}), timeouts {_g(v['timeouts'][0])} "
+                            f"({_g(v['timeouts'][1])})")
         text = f"on the {p} plant, " + "; ".join(bits) if bits else f"on the {p} plant"
+        b_slow, b_fast = best("robustness_slow", p), best("robustness", p)
         if b_slow and b_fast:
-            text += (f"; the lowest ISE after the transient: {ENTRIES[b_slow].label} at {_g(hs)} s, "
-                     f"{ENTRIES[b_fast].label} at {_g(hf)} s")
+            text += (f"; the lowest ISE after the transient of the controllers run: {ENTRIES[b_slow].label} "
+                     f"({ENTRIES[b_fast].label})")
         parts.append(text)
-    return [f"**The two hold times.** With the random values held {_g(hs)} s instead of {_g(hf)} s, "
-            + "; ".join(parts) + ".", ""]
+    text = (f"**The two hold times.** Each value with the random values held {_g(hs)} s, in brackets held "
+            f"{_g(hf)} s: " + "; ".join(parts) + ".")
+    if wider and all(wider):
+        text += (f" The queue's p5–p95 range is wider at {_g(hs)} s for every one of these: a draw held "
+                 "longer is a disturbance inside the loop's band, where a draw held 0.1 s is one the "
+                 "plant averages out.")
+    return [text, ""]
 
 
 def _baselines_section(res: CompareResult) -> list[str]:
