@@ -646,7 +646,12 @@ def _finish(args, plan: Plan, trace, excitation, t_ex: float, out: Path, fig: Pa
     k_eq = plan.settle
     data = data_from_trace(trace, excitation, t_ex, discard=plan.discard, periods=plan.periods,
                            equilibrium=(k_eq, k_eq + plan.equilibrium))
-    cal = analyse(data, plan)
+    try:
+        cal = analyse(data, plan)
+    except ParameterError:
+        raise
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise ParameterError(f"the measurement cannot be analysed: {exc}") from None
     files = [(_atomic_text(out, dumps(cal.to_dict(), indent=1) + "\n"), out)]
     if fig is not None:
         files.append((plot_calibration([cal, *overlays], fig), fig))

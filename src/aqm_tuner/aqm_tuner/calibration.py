@@ -74,7 +74,8 @@ class _Reader:
         self.source = source
 
     def fail(self, text: str) -> ParameterError:
-        return ParameterError(f"calibration file {self.source}: {text}")
+        what = f"calibration {self.source}" if self.source.startswith("<") else f"calibration file {self.source}"
+        return ParameterError(f"{what}: {text}")
 
     def get(self, d: Mapping, key: str, path: str, kind=None):
         if not isinstance(d, Mapping):
@@ -304,7 +305,7 @@ def make_calibration(*, network, model: str, seed: int, frf: FrequencyResponse, 
         "design": {"gain_factor": fit.value("gain_factor"),
                    "extra_delay": max(fit.value("extra_delay"), 0.0), "noise_rms": noise.noise_rms},
     }
-    return calibration_from_dict(from_json(_dumps(to_jsonable(doc))))
+    return calibration_from_dict(from_json(_dumps(to_jsonable(doc))), source="<measured now>")
 
 
 def _dumps(doc) -> str:
