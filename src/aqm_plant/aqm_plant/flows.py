@@ -254,7 +254,7 @@ class FlowModel(QueueModel):
             self._run_tcp(n)
             return
         W, E, Tp_i, tmp = self.W, self.E, self.Tp_i, self._tmp
-        pe_ring, L = self._pe, self._L
+        pe_ring, y_ring, L = self._pe, self._yr, self._L
         pending = self._pending
         rng = self.rng
         dt, inv_dt = self.dt, 1.0 / self.dt
@@ -263,10 +263,11 @@ class FlowModel(QueueModel):
         clip_R = self._clip_R
         cap = self.marks_per_step
         p = self.p
-        q, k, df = self.q, self.k, self.df
+        q, k, df, y = self.q, self.k, self.df, self._y
         arrived, drops, marks = self.arrived, self.drops, self.marks
         served = dt * C
         for _ in range(n):
+            y_ring[k % L] = y
             # marks sent earlier that reach their flows now
             due = pending.pop(k, None)
             if due is not None:
@@ -309,8 +310,9 @@ class FlowModel(QueueModel):
             arrived += inflow
             q, dropped, df = queue_step(q, inflow, served, B)
             drops += dropped
+            y += inflow - dropped
             k += 1
-        self.q, self.k, self.df = q, k, df
+        self.q, self.k, self.df, self._y = q, k, df, y
         self.arrived, self.drops, self.marks = arrived, drops, marks
 
     # -- the TCP behaviours (any switch on) ------------------------------------------------
@@ -369,7 +371,7 @@ class FlowModel(QueueModel):
         """:meth:`run` with the TCP behaviours switched on (signals handled one by one: a few
         per round trip and flow, so a Python loop over them costs little)."""
         W, E, Tp_i = self.W, self.E, self.Tp_i
-        pe_ring, L = self._pe, self._L
+        pe_ring, y_ring, L = self._pe, self._yr, self._L
         rng = self.rng
         dt = self.dt
         C, B, W_max = self.C, self.buffer, self.W_max
@@ -379,6 +381,7 @@ class FlowModel(QueueModel):
         q, k, df = self.q, self.k, self.df
         served = dt * C
         for _ in range(n):
+            y_ring[k % L] = self._y
             R = q * invC + Tp_i
             if self._clip_R:
                 np.maximum(R, R_MIN, out=R)
@@ -455,5 +458,6 @@ class FlowModel(QueueModel):
             inflow_q = inflow - taken
             q, dropped, df = queue_step(q, inflow_q, served, B)
             self.drops += dropped + early
+            self._y += inflow_q - dropped
             k += 1
         self.q, self.k, self.df = q, k, df

@@ -74,7 +74,7 @@ class FluidModel(QueueModel):
         """
         if n <= 0:
             return
-        h, pe_ring, L = self._h, self._pe, self._L
+        h, pe_ring, y_ring, L = self._h, self._pe, self._yr, self._L
         dt = self.dt
         hdt = 0.5 * dt
         inv_dt = 1.0 / dt
@@ -84,7 +84,7 @@ class FluidModel(QueueModel):
         p = self.p
         omp = 1.0 - p
         W, q, k, df = self.W, self.q, self.k, self.df
-        arrived, drops = self.arrived, self.drops
+        arrived, drops, y = self.arrived, self.drops, self._y
         served = dt * C
         r_min, fl = R_MIN, floor
         kf = float(k)            # k as a float (exact): float-only arithmetic is faster
@@ -97,6 +97,7 @@ class FluidModel(QueueModel):
             j = k % L
             h[j] = hk
             pe_ring[j] = pe
+            y_ring[j] = y
             # stage 1 at t_k: the delayed product at t_k - R(t_k), between steps i and
             # i + 1 <= k (R > 0), both in the ring (which now holds steps k+1-L .. k)
             x = kf - R * inv_dt
@@ -137,15 +138,17 @@ class FluidModel(QueueModel):
             # the queue held in [0, buffer] (queue_step)
             inflow = hdt * (a1 + a2)
             arrived += inflow
+            y += inflow
             q = q + inflow - served
             if q < 0.0:
                 q = 0.0
                 df = 0.0
             elif q > B:
                 drops += q - B
+                y -= q - B
                 df = (q - B) / inflow
                 q = B
             else:
                 df = 0.0
         self.W, self.q, self.k, self.df = W, q, k + 1, df
-        self.arrived, self.drops = arrived, drops
+        self.arrived, self.drops, self._y = arrived, drops, y

@@ -70,6 +70,15 @@ def check_packet_values(values: Mapping[str, Any]) -> None:
                              f"after {HEADER_BYTES} bytes of headers")
 
 
+def _attribute_text(value: Any) -> str:
+    """A Python value as the text ns-3 parses for an attribute (booleans as true/false)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
 def packet_options(values: Mapping[str, Any]) -> dict[str, Any]:
     """The :class:`PacketModel` keyword arguments that come from the ``packet_*`` plant parameters."""
     return dict(sample_period=values["sample_period"], tcp=values["packet_tcp"],
@@ -104,13 +113,21 @@ class PacketModel:
         initial flows start at uniform random times in [0, start_spread] [s].
     seed
         the ns-3 run number (``seed + 1``) and ``rng`` draw the start times.
+    native
+        None (the project's queue disc, driven by :attr:`p`), or ``(type, attributes)``:
+        one of ns-3's own queue discs on the same network instead (``"ns3::PieQueueDisc"``,
+        ``"ns3::RedQueueDisc"``; attributes as name -> value, written as ns-3 parses
+        attribute texts; its ``MaxSize`` is ``buffer - 1`` packets).  It decides every
+        packet itself: :attr:`p` and :attr:`marking` are kept but not used.  The native
+        reference of the validation (:mod:`aqm_bringup.native`).
     """
 
     def __init__(self, *, N: float, C: float, Tp: float, buffer: float, dt: float,
                  sample_period: float, q_init: float = 0.0, W_init: float = 1.0, p_init: float = 0.0,
                  W_max: float = 1000.0, tcp: str = "newreno", ecn: bool = True,
                  drop_above: float = 1.0, packet_size: int = 1500, start_spread: float = 1.0,
-                 seed: int = 0, rng: np.random.Generator | None = None) -> None:
+                 seed: int = 0, rng: np.random.Generator | None = None,
+                 native: tuple[str, Mapping[str, Any]] | None = None) -> None:
         global _current
         check_packet_values(dict(q_init=q_init, Tp_spread=0.0, buffer=buffer, packet_size=packet_size))
         if tcp not in TCP_VARIANTS:
@@ -146,6 +163,12 @@ class PacketModel:
         import cppyy
 
         cfg.start_times = cppyy.gbl.std.vector["double"]([float(t) for t in starts])
+        if native is not None:
+            disc, attributes = native
+            cfg.native_disc = str(disc)
+            cfg.native_names = cppyy.gbl.std.vector["std::string"]([str(k) for k in attributes])
+            cfg.native_values = cppyy.gbl.std.vector["std::string"]([_attribute_text(v) for v in attributes.values()])
+        self.native = None if native is None else str(native[0])
         self._initial_window = float(cfg.initial_cwnd)
         self._plant = lib.Plant()
         self._plant.Build(cfg)
@@ -241,6 +264,9 @@ class PacketModel:
         snap = {name: float(getattr(c, field)) for name, field in _COUNTERS}
         snap["rtt_sum"] = float(c.rtt_sum)
         snap["sojourn_sum"] = float(c.sojourn_sum)
+        snap["head_sojourn"] = float(c.head_sojourn)
+        snap["busy_ns"] = int(c.busy_ns)
+        snap["busy_bytes"] = float(c.busy_bytes)
         snap["q_integral"] = float(c.q_integral)
         snap["t"] = self.k * self.dt
         return snap
@@ -295,6 +321,30 @@ class PacketModel:
     def departure_rate(self) -> float:
         """Packets/s whose transmission started over the last sample period (0 before the first)."""
         return self._rate("departures")
+
+    def link_use(self) -> tuple[float, int]:
+        """What the bottleneck has transmitted so far: (packets, busy time [ns]).
+
+        Packets in full frames (bytes / ``packet_size``: a SYN or an RST counts for its
+        share of a frame), the frame on the wire for its part transmitted so far; the
+        busy time is the time spent transmitting, so its growth over a period, divided by
+        the period, is the share of the period the link was busy (at most 1).
+        """
+        return self._cur["busy_bytes"] / self.packet_size, self._cur["busy_ns"]
+
+    def served(self) -> float:
+        """Packets the bottleneck has transmitted so far, in full frames (:meth:`link_use`)."""
+        return self._cur["busy_bytes"] / self.packet_size
+
+    def head_sojourn(self) -> float:
+        """The sojourn time of the last packet that left the router [s]: from its arrival to
+        the start of its transmission; 0 when no packet waited behind it (ns-3's PieQueueDisc
+        and Linux's sch_pie measure the same at their dequeue)."""
+        return self._cur["head_sojourn"]
+
+    def native_queue_delay(self) -> float:
+        """With ns-3's PieQueueDisc (``native``): the queue delay it computes with now [s]; else NaN."""
+        return float(self._plant.NativeQueueDelay())
 
     def p_applied(self) -> float:
         """The congestion signal the router applied over the last sample period.

@@ -8,7 +8,9 @@
 // or dropped (not ECN-capable, or p above drop_above) with the probability p that Python sets
 // before each sample period, spaced as the controller's marking code says (independent marks,
 // or RED's count / wait spacing: docs/controller.md).  The choices are stated in docs/plant.md
-// ("The packet model").
+// ("The packet model").  For the validation against ns-3's own AQMs the same network can carry
+// one of ns-3's queue discs instead (PlantConfig::native_disc, e.g. ns3::PieQueueDisc): then p
+// and the marking code are not used, and the counters come from the disc's trace sources.
 // Written for ns-3.44 from its public API; nothing here is copied from ns-3's own models.
 
 #include <algorithm>
@@ -34,7 +36,10 @@ struct Counters
     uint64_t tx_starts = 0;       // frames whose transmission on the bottleneck started
     uint64_t tx_full = 0;         // ... of them full frames (frame_bytes, i.e. an MSS of payload)
     uint64_t tx_bytes = 0;        // ... their bytes (PPP header included)
+    int64_t busy_ns = 0;          // time the bottleneck spent transmitting [ns] (the frame on the wire: its part so far)
+    double busy_bytes = 0.0;      // bytes it transmitted (the frame on the wire: its part so far)
     double sojourn_sum = 0.0;     // sum over tx_starts of (transmission start - arrival) [s]
+    double head_sojourn = 0.0;    // (transmission start - arrival) of the last frame that left; 0 if none waits behind it [s]
     double q_integral = 0.0;      // integral of q(t) dt [packet s]
     uint64_t rtt_samples = 0;     // RTT samples taken by the senders (TCP's own estimator input)
     double rtt_sum = 0.0;         // their sum [s]
@@ -63,9 +68,8 @@ class MarkQueueDisc : public QueueDisc
     {
     }
 
-    void Configure(Counters* counters, uint32_t limit, double dropAbove, Ptr<UniformRandomVariable> u)
+    void Configure(uint32_t limit, double dropAbove, Ptr<UniformRandomVariable> u)
     {
-        m_counters = counters;
         m_limit = limit;
         m_dropAbove = dropAbove;
         m_u = u;
@@ -87,25 +91,14 @@ class MarkQueueDisc : public QueueDisc
     // packets in the device queue behind the disc (the router's queue q is both)
     void SetDevicePackets(uint32_t n) { m_devicePackets = n; }
 
-    // called by the plant when a frame leaves (transmission starts): the FIFO of arrival times
-    void Departed(Time now)
-    {
-        if (!m_arrivalTimes.empty())
-        {
-            m_counters->sojourn_sum += (now - m_arrivalTimes.front()).GetSeconds();
-            m_arrivalTimes.pop_front();
-        }
-    }
-
   private:
+    // (the plant counts arrivals, marks and drops from the queue disc's trace sources)
     bool DoEnqueue(Ptr<QueueDiscItem> item) override
     {
-        m_counters->arrivals++;
         // one uniform draw per arrival, whatever happens to the packet (a fixed stream)
         double u = m_u->GetValue();
         if (GetNPackets() >= m_limit)
         {
-            m_counters->overflow_drops++;
             DropBeforeEnqueue(item, "overflow");
             return false;
         }
@@ -114,18 +107,11 @@ class MarkQueueDisc : public QueueDisc
             bool marked = (m_p <= m_dropAbove) && Mark(item, "mark");
             if (!marked)
             {
-                m_counters->early_drops++;
                 DropBeforeEnqueue(item, "early drop");
                 return false;
             }
-            m_counters->marks++;
         }
-        bool ok = GetInternalQueue(0)->Enqueue(item);
-        if (ok)
-        {
-            m_arrivalTimes.push_back(Simulator::Now());
-        }
-        return ok;
+        return GetInternalQueue(0)->Enqueue(item);
     }
 
     // RED's per-packet decision (Floyd and Jacobson's count, ns-3's wait), or an independent
@@ -181,7 +167,6 @@ class MarkQueueDisc : public QueueDisc
 
     void InitializeParams() override {}
 
-    Counters* m_counters = nullptr;
     uint32_t m_limit = 1;
     double m_p = 0.0;
     double m_dropAbove = 1.0;
@@ -189,7 +174,6 @@ class MarkQueueDisc : public QueueDisc
     int64_t m_count = -1;
     uint32_t m_devicePackets = 0;
     Ptr<UniformRandomVariable> m_u;
-    std::deque<Time> m_arrivalTimes;
 };
 
 // ------------------------------------------------------------------------------------------
@@ -323,6 +307,12 @@ struct PlantConfig
     double access_ratio = 100.0;    // access and reverse links run this many times faster than C
     uint32_t seed = 0;              // ns-3 run number
     std::vector<double> start_times; // [s], one per initial flow
+    // "" (the project's MarkQueueDisc, driven by p), or the TypeId of one of ns-3's own queue discs
+    // (ns3::PieQueueDisc, ns3::RedQueueDisc) with its attributes as (name, value) texts; its MaxSize
+    // is buffer - 1 packets like the MarkQueueDisc's
+    std::string native_disc;
+    std::vector<std::string> native_names;
+    std::vector<std::string> native_values;
 };
 
 class Plant
@@ -359,15 +349,43 @@ class Plant
         m_rTx = MakeDevice(m_router, m_bottleneck, true, 1);
         m_dTx = MakeDevice(m_receiver, m_bottleneck, false, 100000);
 
-        m_qdisc = CreateObject<MarkQueueDisc>();
-        Ptr<UniformRandomVariable> u = CreateObject<UniformRandomVariable>();
-        u->SetStream(1);
-        m_qdisc->Configure(&m_counters, cfg.buffer - 1, cfg.drop_above, u);
-        m_router->GetObject<TrafficControlLayer>()->SetRootQueueDiscOnDevice(m_rTx, m_qdisc);
+        m_limit = cfg.buffer - 1;
+        if (cfg.native_disc.empty())
+        {
+            m_qdisc = CreateObject<MarkQueueDisc>();
+            Ptr<UniformRandomVariable> u = CreateObject<UniformRandomVariable>();
+            u->SetStream(1);
+            m_qdisc->Configure(m_limit, cfg.drop_above, u);
+            m_disc = m_qdisc;
+        }
+        else
+        {
+            ObjectFactory factory;
+            factory.SetTypeId(cfg.native_disc);
+            for (std::size_t i = 0; i < cfg.native_names.size(); i++)
+            {
+                factory.Set(cfg.native_names[i], StringValue(cfg.native_values[i]));
+            }
+            factory.Set("MaxSize", QueueSizeValue(QueueSize(QueueSizeUnit::PACKETS, m_limit)));
+            m_disc = factory.Create<QueueDisc>();
+            m_pie = DynamicCast<PieQueueDisc>(m_disc);
+            if (m_pie)
+            {
+                m_pie->AssignStreams(1);
+            }
+            if (Ptr<RedQueueDisc> red = DynamicCast<RedQueueDisc>(m_disc))
+            {
+                red->AssignStreams(1);
+            }
+        }
+        m_router->GetObject<TrafficControlLayer>()->SetRootQueueDiscOnDevice(m_rTx, m_disc);
         m_rTx->TraceConnectWithoutContext("PhyTxBegin", MakeCallback(&Plant::OnTxBegin, this));
         m_rTx->GetQueue()->TraceConnectWithoutContext("PacketsInQueue",
                                                       MakeCallback(&Plant::OnDeviceQueue, this));
-        m_qdisc->TraceConnectWithoutContext("PacketsInQueue", MakeCallback(&Plant::OnDiscQueue, this));
+        m_disc->TraceConnectWithoutContext("PacketsInQueue", MakeCallback(&Plant::OnDiscQueue, this));
+        m_disc->TraceConnectWithoutContext("Enqueue", MakeCallback(&Plant::OnEnqueue, this));
+        m_disc->TraceConnectWithoutContext("DropBeforeEnqueue", MakeCallback(&Plant::OnDrop, this));
+        m_disc->TraceConnectWithoutContext("Mark", MakeCallback(&Plant::OnMark, this));
 
         Ipv4Address s = AddInterface(m_sender, m_sTx, "10.1.1.1");
         Ipv4Address r1 = AddInterface(m_router, m_rFromS, "10.1.1.2");
@@ -395,19 +413,38 @@ class Plant
     }
 
     // -- inputs (between two RunUntil calls) ---------------------------------------------
-    void SetProbability(double p) { m_qdisc->SetProbability(p); }
+    // (with a native queue disc p and the code are kept but not used: the disc decides itself)
+    void SetProbability(double p)
+    {
+        m_p = p;
+        if (m_qdisc)
+        {
+            m_qdisc->SetProbability(p);
+        }
+    }
 
-    double GetProbability() const { return m_qdisc->GetProbability(); }
+    double GetProbability() const { return m_p; }
 
-    void SetMarking(int code) { m_qdisc->SetMarking(code); }
+    void SetMarking(int code)
+    {
+        m_marking = code;
+        if (m_qdisc)
+        {
+            m_qdisc->SetMarking(code);
+        }
+    }
 
-    int GetMarking() const { return m_qdisc->GetMarking(); }
+    int GetMarking() const { return m_marking; }
+
+    // the queue delay ns-3's PieQueueDisc computes with now (its m_qDelay) [s]; NaN without one
+    double NativeQueueDelay() const { return m_pie ? m_pie->GetQueueDelay().GetSeconds() : std::nan(""); }
 
     void SetRate(double C)
     {
         uint64_t bps = static_cast<uint64_t>(std::llround(C * 8.0 * m_cfg.frame_bytes));
         uint64_t fast = static_cast<uint64_t>(std::llround(C * m_cfg.access_ratio * 8.0 * m_cfg.frame_bytes));
-        m_rTx->SetDataRate(DataRate(bps));
+        m_rate = DataRate(bps);
+        m_rTx->SetDataRate(m_rate);
         m_dTx->SetDataRate(DataRate(fast));
         m_sTx->SetDataRate(DataRate(fast));
         m_rFromS->SetDataRate(DataRate(fast));
@@ -448,6 +485,7 @@ class Plant
             Simulator::Run();
         }
         Integrate(Simulator::Now());
+        LinkUse(Simulator::Now());
     }
 
     // -- outputs -------------------------------------------------------------------------
@@ -489,6 +527,9 @@ class Plant
 
     void Destroy()
     {
+        m_qdisc = nullptr;
+        m_pie = nullptr;
+        m_disc = nullptr;
         m_flows.clear();
         m_active.clear();
         m_started.clear();
@@ -615,18 +656,71 @@ class Plant
     {
         Integrate(Simulator::Now());
         m_devicePackets = n;
-        m_qdisc->SetDevicePackets(n);
+        if (m_qdisc)
+        {
+            m_qdisc->SetDevicePackets(n);
+        }
     }
 
+    // the queue disc's trace sources: every packet arriving at the router is enqueued or
+    // dropped before the enqueue (a drop with the disc full is an overflow, any other an
+    // early drop); a mark is counted when the disc marks
+    void OnEnqueue(Ptr<const QueueDiscItem>)
+    {
+        m_counters.arrivals++;
+        m_arrivalTimes.push_back(Simulator::Now());
+    }
+
+    void OnDrop(Ptr<const QueueDiscItem>, const char*)
+    {
+        m_counters.arrivals++;
+        if (m_disc->GetNPackets() >= m_limit)
+        {
+            m_counters.overflow_drops++;
+        }
+        else
+        {
+            m_counters.early_drops++;
+        }
+    }
+
+    void OnMark(Ptr<const QueueDiscItem>, const char*) { m_counters.marks++; }
+
+    // a frame starts on the bottleneck: it has left the router's queue (queue disc and device
+    // queue hold the packets between their arrival and this moment, in order)
     void OnTxBegin(Ptr<const Packet> p)
     {
+        Time now = Simulator::Now();
         m_counters.tx_starts++;
         m_counters.tx_bytes += p->GetSize();
         if (p->GetSize() == m_cfg.frame_bytes)
         {
             m_counters.tx_full++;
         }
-        m_qdisc->Departed(Simulator::Now());
+        if (!m_arrivalTimes.empty())
+        {
+            double sojourn = (now - m_arrivalTimes.front()).GetSeconds();
+            m_arrivalTimes.pop_front();
+            m_counters.sojourn_sum += sojourn;
+            m_counters.head_sojourn = m_arrivalTimes.empty() ? 0.0 : sojourn;
+        }
+        // the frame before this one has been transmitted completely (one transmitter; the
+        // device takes the same whole-nanosecond transmission time)
+        m_busyDone += m_frameTime;
+        m_bytesDone += m_frameBytes;
+        m_frameStart = now;
+        m_frameTime = m_rate.CalculateBytesTxTime(p->GetSize());
+        m_frameBytes = p->GetSize();
+    }
+
+    // busy time and bytes transmitted up to now, the frame on the wire counted for its part so far
+    void LinkUse(Time now)
+    {
+        Time part = std::min(now - m_frameStart, m_frameTime);
+        m_counters.busy_ns = (m_busyDone + part).GetNanoSeconds();
+        m_counters.busy_bytes = m_bytesDone + (m_frameTime.IsStrictlyPositive()
+                                               ? m_frameBytes * part.GetSeconds() / m_frameTime.GetSeconds()
+                                               : 0.0);
     }
 
     PlantConfig m_cfg;
@@ -635,7 +729,18 @@ class Plant
     Ptr<Node> m_sender, m_router, m_receiver;
     Ptr<FifoDelayChannel> m_access, m_bottleneck;
     Ptr<PointToPointNetDevice> m_sTx, m_rFromS, m_rTx, m_dTx;
-    Ptr<MarkQueueDisc> m_qdisc;
+    Ptr<QueueDisc> m_disc;        // the bottleneck's root queue disc: m_qdisc, or a native one
+    Ptr<MarkQueueDisc> m_qdisc;   // (null with a native disc)
+    Ptr<PieQueueDisc> m_pie;      // the native disc when it is ns-3's PIE
+    uint32_t m_limit = 1;
+    double m_p = 0.0;
+    int m_marking = MarkQueueDisc::kIndependent;
+    std::deque<Time> m_arrivalTimes; // arrival times of the packets in the router (disc + device queue)
+    DataRate m_rate;
+    Time m_busyDone{0};          // transmission time of the frames before the last one that started
+    double m_bytesDone = 0.0;    // ... and their bytes
+    Time m_frameStart{0}, m_frameTime{0}; // the last frame that started: when, for how long
+    double m_frameBytes = 0.0;
     Ptr<Socket> m_listen;
     Ipv4Address m_dAddr;
     std::vector<Ptr<TcpSocketBase>> m_flows;

@@ -13,7 +13,9 @@ code, which a model that marks packet by packet applies), ``N``, ``C``, ``Tp``,
 ``arrived``, ``drops``
 (cumulative [packets]); the methods ``run(n)``, ``set_network(N=, C=, Tp=)``
 (raising ``ValueError`` and changing nothing if refused), ``observe()`` (see
-:meth:`QueueModel.observe`) and ``departure_rate()``.  The queue is held in
+:meth:`QueueModel.observe`), ``departure_rate()``, ``head_sojourn()`` (the
+time the fluid leaving now entered the queue: :meth:`QueueModel.head_sojourn`) and
+``served()`` (packets transmitted so far).  The queue is held in
 [0, buffer]; what would exceed the buffer is dropped and counted, and the
 dropped fraction ``f`` of the arrivals joins the congestion signal:
 ``p' = p + (1 - p) f`` (a dropped packet tells its flow about congestion as a
@@ -24,6 +26,7 @@ silent are in ``docs/plant.md``.
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 
 __all__ = ["R_MIN", "MAX_HISTORY_STEPS", "QueueModel", "queue_step", "interpolate"]
 
@@ -87,10 +90,15 @@ class QueueModel:
         self.drops = 0.0
         self.df = 0.0
         self._check_history(self.history_steps(self.C, self.Tp))
-        # history of the effective mark probability p' (for p_applied); the fluid
-        # model adds its own ring of W p'/R with the same length
+        #: packets that have entered the queue so far (admitted: arrived and not dropped), the
+        #: q_init packets counted as entering at t = 0; the models keep it step by step
+        self._q_init = self.q
+        self._y = self.q
+        # history of the effective mark probability p' (for p_applied) and of _y (for
+        # head_sojourn); the fluid model adds its own ring of W p'/R with the same length
         self._L = 0
         self._pe: list[float] = []
+        self._yr: list[float] = []
         self._ensure_history()
 
     # -- the network -------------------------------------------------------------
@@ -117,7 +125,7 @@ class QueueModel:
     # -- history rings -------------------------------------------------------------
     def _rings(self) -> list[tuple[list[float], float]]:
         """The history rings and the value each holds before t = 0."""
-        return [(self._pe, self._pe_initial())]
+        return [(self._pe, self._pe_initial()), (self._yr, self._q_init)]
 
     def _pe_initial(self) -> float:
         return self.p if self.k == 0 else self._pe[(self.k - 1) % self._L]
@@ -186,6 +194,42 @@ class QueueModel:
         """
         return (self.q, self.mean_window(), self.R, self.p, self.p_applied(),
                 self.arrival_rate())
+
+    def served(self) -> float:
+        """Packets the link has transmitted so far (admitted, and no longer in the queue)."""
+        return self._y - self.q
+
+    def head_sojourn(self) -> float:
+        """The sojourn time of the fluid leaving the queue now [s]: now minus the time it entered.
+
+        FIFO: the fluid that leaves now entered when the packets admitted so far first
+        reached those that have left so far (``_y - q``); found in the history of ``_y``
+        (one entry per step, linearly interpolated).  0 with an empty queue; the
+        ``q_init`` packets entered at t = 0; a sojourn longer than the history kept is
+        taken as the oldest kept (only after a large change of C or Tp).
+        """
+        q = self.q
+        if q <= 0.0:
+            return 0.0
+        left = self._y - q                 # packets that have left so far
+        k = self.k
+        if left <= self._q_init:           # still the packets of t = 0
+            return k * self.dt
+        ring, L = self._yr, self._L
+        # the ring holds _y of steps k-L .. k-1 at index step % L, non-decreasing in the step:
+        # indices j .. L-1 (the older steps, and the fill value before t = 0) then 0 .. j-1
+        j = k % L
+        if j and ring[L - 1] < left:
+            i = bisect_left(ring, left, 0, j)           # the first step with _y >= left ...
+            step = k - j + i
+        else:
+            i = bisect_left(ring, left, j, L)
+            step = k - L + (i - j)
+            if i == j:                                  # ... older than the history kept
+                return min(k, L) * self.dt
+        b = ring[i] if step < k else self._y
+        a = ring[(step - 1) % L]
+        return (k - step + (b - left) / (b - a)) * self.dt
 
     def departure_rate(self) -> float:
         """Packets/s leaving the queue now: C while it is not empty, else what arrives."""

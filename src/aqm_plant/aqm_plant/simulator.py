@@ -36,7 +36,7 @@ _SPECS = {s.name: s for s in PLANT_PARAMS}
 #: :meth:`aqm_plant.flows.FlowModel.telemetry`)
 TELEMETRY_KEYS = ("t", "q", "W", "R", "p", "p_applied", "throughput", "utilisation",
                   "arrival_rate", "drops", "N", "C", "Tp", "invalid_p", "p_clamped", "p_ignored",
-                  "marking", "marking_ignored")
+                  "marking", "marking_ignored", "head_sojourn", "served")
 #: the marking codes a router that marks packet by packet knows (docs/controller.md: 0
 #: independent marks with p; RED's 1 below min_th, 2 count spacing, 3 wait spacing, 4 forced)
 MARKING_CODES = (0.0, 1.0, 2.0, 3.0, 4.0)
@@ -49,10 +49,14 @@ class PlantSimulator:
     missing ones take their defaults, every one is validated, and the
     cross-parameter rules of :func:`aqm_plant.params.check_plant_values` are
     checked: a refused value raises :class:`aqm_common.params.ParameterError`
-    naming it.
+    naming it.  ``native`` (``model = packet`` only): one of ns-3's own queue discs
+    on the bottleneck instead of the controller's p, ``(type, attributes)`` as
+    :class:`aqm_plant.packet.PacketModel` takes it (the validation's native
+    reference, :mod:`aqm_bringup.native`).
     """
 
-    def __init__(self, values: Mapping[str, Any]) -> None:
+    def __init__(self, values: Mapping[str, Any], *,
+                 native: tuple[str, Mapping[str, Any]] | None = None) -> None:
         v = resolve(PLANT_PARAMS, values)
         derived = check_plant_values(v)
         self.values = v
@@ -74,18 +78,23 @@ class PlantSimulator:
             self._fetch_event()
         common = dict(buffer=v["buffer"], dt=v["dt"], q_init=v["q_init"], W_init=v["W_init"],
                       p_init=v["p_init"], W_max=v["W_max"], **network)
+        if native is not None and v["model"] != "packet":
+            raise ParameterError(f"a native ns-3 queue disc needs model = packet, not {v['model']!r}")
         if v["model"] == "fluid":
             self.model = FluidModel(**common)
         elif v["model"] == "packet":   # ns-3, loaded on first use (docs/plant.md)
             from .packet import PacketModel, packet_options
             self.model = PacketModel(**common, **packet_options(v),
-                                     rng=np.random.default_rng(flows_seed))
+                                     rng=np.random.default_rng(flows_seed), native=native)
         else:
             self.model = FlowModel(**common, Tp_spread=v["Tp_spread"],
                                    rng=np.random.default_rng(flows_seed), **flow_options(v))
-        self._period = None  # (arrived, drops, q) change over the last sample period
+        self._period = None  # (throughput, utilisation) of the last sample period
         self._period_s = ns_to_sec(self.sample_period_ns)
         self._flows = isinstance(self.model, FlowModel)
+        #: the packet model measures what its link transmitted (link_use); the others serve
+        #: what was admitted and has left
+        self._measured_link = hasattr(self.model, "link_use")
 
     # -- time ------------------------------------------------------------------------
     @property
@@ -168,9 +177,19 @@ class PlantSimulator:
             self._next = (-(-t_ns // self.dt_ns), changes)  # first step at or after t_ns
 
     def advance(self) -> None:
-        """Integrate one sample period (the scenario applied at each dt step)."""
+        """Integrate one sample period (the scenario applied at each dt step).
+
+        Measures the period's ``throughput`` [packets/s] (what the link transmitted) and
+        ``utilisation`` (the share of the period it was busy): the fluid and per-flow
+        models transmit what was admitted and has left, at C while busy, so the busy time
+        is that over C, summed over the stretches between two changes of C; the packet
+        model measures both on its link.
+        """
         m = self.model
         arrived, drops, q = m.arrived, m.drops, m.q
+        link = m.link_use() if self._measured_link else None
+        mark = None          # (arrived, drops, q) at the last change of C in this period
+        busy = 0.0           # busy time [s] before it
         left = self.sample_steps
         if self._next is None or self._next[0] > m.k + left:   # no event in this period
             m.run(left)
@@ -181,9 +200,25 @@ class PlantSimulator:
             m.run(n)
             left -= n
             while self._next is not None and self._next[0] <= m.k:
+                C_before = m.C
                 m.set_network(**self._next[1])
                 self._fetch_event()
-        self._period = (m.arrived - arrived, m.drops - drops, m.q - q)
+                if m.C != C_before and link is None:
+                    a, d, qq = mark if mark is not None else (arrived, drops, q)
+                    busy += ((m.arrived - a) - (m.drops - d) - (m.q - qq)) / C_before
+                    mark = (m.arrived, m.drops, m.q)
+        T = self._period_s
+        if link is not None:         # the busy time in whole ns: at most the period, exactly
+            served, busy_ns = m.link_use()
+            self._period = ((served - link[0]) / T, (busy_ns - link[1]) / self.sample_period_ns)
+        else:
+            throughput = ((m.arrived - arrived) - (m.drops - drops) - (m.q - q)) / T
+            if mark is None:          # one C over the whole period
+                self._period = (throughput, throughput / m.C)
+            else:
+                a, d, qq = mark
+                busy += ((m.arrived - a) - (m.drops - d) - (m.q - qq)) / m.C
+                self._period = (throughput, busy / T)
 
     # -- outputs ---------------------------------------------------------------------
     def sample(self) -> dict[str, float]:
@@ -191,20 +226,24 @@ class PlantSimulator:
 
         ``t`` [s], ``q`` [packets], ``W`` (mean) window [packets], ``R`` [s],
         ``p`` the mark probability in force, ``p_applied`` the delayed signal
-        p'(t - R(t)) the flows react to now, ``throughput`` [packets/s] the mean
-        departure rate over the last sample period (instantaneous at t = 0),
-        ``utilisation`` = throughput / C, ``arrival_rate`` [packets/s] now,
-        ``drops`` [packets] cumulative, ``N``, ``C``, ``Tp`` in force, and the
-        counts of refused p values (``invalid_p`` = ``p_clamped`` + ``p_ignored``).
+        p'(t - R(t)) the flows react to now, ``throughput`` [packets/s] what the link
+        transmitted over the last sample period (in full packets; instantaneous at
+        t = 0), ``utilisation`` the share of that period the link was busy
+        (throughput / C when C held; at t = 0 the instantaneous throughput / C),
+        ``arrival_rate`` [packets/s] now, ``drops`` [packets] cumulative, ``N``,
+        ``C``, ``Tp`` in force, the counts of refused p values (``invalid_p`` =
+        ``p_clamped`` + ``p_ignored``), ``head_sojourn`` [s], the sojourn time of
+        the packet (fluid) leaving the queue now (0 with an empty queue), and ``served``
+        [packets], what the link has transmitted so far (cumulative, in full packets).
         """
         m = self.model
         q, W, R, p, p_applied, arrival_rate = m.observe()
         C = m.C
         if self._period is None:
             throughput = m.departure_rate()
+            utilisation = throughput / C
         else:
-            arrived, dropped, dq = self._period
-            throughput = (arrived - dropped - dq) / self._period_s
+            throughput, utilisation = self._period
         clamped, ignored = self.p_clamped, self.p_ignored
         out = {
             "t": ns_to_sec(m.k * self.dt_ns),
@@ -214,7 +253,7 @@ class PlantSimulator:
             "p": p,
             "p_applied": p_applied,
             "throughput": throughput,
-            "utilisation": throughput / C,
+            "utilisation": utilisation,
             "arrival_rate": arrival_rate,
             "drops": m.drops,
             "N": float(m.n) if self._flows else m.N,
@@ -225,6 +264,8 @@ class PlantSimulator:
             "p_ignored": float(ignored),
             "marking": m.marking,
             "marking_ignored": float(self.marking_ignored),
+            "head_sojourn": m.head_sojourn(),
+            "served": m.served(),
         }
         extra = getattr(m, "telemetry", None)   # the per-flow and packet models' own keys
         if extra is not None:

@@ -242,3 +242,58 @@ def test_cubic_is_selectable(ns3):
         means[tcp] = (out["W"][after].mean(), out["q"][after].mean())
     assert means["cubic"][0] > 1.2 * means["newreno"][0]
     assert means["cubic"][1] > means["newreno"][1]
+
+
+# -- what the link served, and the sojourn time of what leaves (issue 18) ------------------------
+def test_utilisation_is_the_busy_share_with_churned_flows(ns3):
+    """Flows that join and leave every 0.5 s put SYNs, their ACKs and RSTs on the bottleneck:
+    short frames.  Counted as packets they made the 'utilisation' exceed 1 (frames/s over C);
+    it is the share of each sample period the link was busy transmitting, which is at most 1,
+    and its mean is the bytes the link sent over what it could have sent."""
+    times = [float(t) for t in np.arange(2.0, 10.0, 0.5)]
+    sim = PlantSimulator({**SEED_PLANT, "seed": 2, "p_init": 0.02, "scenario": "steps",
+                          "step_N_times": times, "step_N_values": [10.0 if i % 2 else 60.0 for i in range(len(times))]})
+    out = sim.run(1000)
+    last = sim.sample()                                     # the period [9.99, 10] s too
+    frames, full, sent = sim.model.frames()
+    assert full < 0.9 * frames                              # many short frames
+    frame_rate = np.diff(out["departures"]) / 0.01 / 250.0
+    assert frame_rate[200:].mean() > 1.05                   # what frames per second over C said
+    assert out["utilisation"].max() <= 1.0 and out["utilisation"].min() >= 0.0
+    # the bytes on the wire over what the link could carry, independently of the busy time
+    # (frames() counts a frame when it starts: the one on the wire at 10 s is in it whole)
+    seconds = sent * 8.0 / (250.0 * 8 * 1500)
+    busy = (out["utilisation"][1:].sum() + last["utilisation"]) * 0.01
+    assert busy == pytest.approx(seconds, abs=1.0 / 250.0) and busy <= seconds
+    # throughput: the same bytes, in full packets per second (a SYN counts for its size)
+    assert last["served"] == pytest.approx((out["throughput"][1:].sum() + last["throughput"]) * 0.01,
+                                           rel=1e-9)
+    assert last["served"] == pytest.approx(sent / 1500.0, abs=1.0)
+
+
+def test_head_sojourn_is_what_ns3s_pie_measures(ns3):
+    """With ns-3's own PieQueueDisc on the bottleneck, the delay it computes with (the
+    sojourn time of the packet it dequeued last, 0 when that emptied it) and the plant's
+    head_sojourn (arrival to transmission start of the packet that left last): the plant's
+    includes the one frame time the packet then waits in the device queue, 1/C."""
+    from aqm_bringup.native import native_disc
+    from aqm_common.params import resolve
+    from aqm_pid_controller.params import SPECS
+    from aqm_plant.params import PLANT_PARAMS
+
+    plant = resolve(PLANT_PARAMS, {**SEED_PLANT, "seed": 1, "packet_drop_above": 0.1})
+    ctl = resolve(SPECS, {"law": "pie", "C": 250.0, "pie.target": 0.4})
+    sim = PlantSimulator(plant, native=native_disc(ctl, plant))
+    ours, theirs, q = [], [], []
+    for _ in range(2000):
+        s = sim.sample()
+        ours.append(s["head_sojourn"])
+        theirs.append(sim.model.native_queue_delay())
+        q.append(s["q"])
+        sim.advance()
+    ours, theirs, q = (np.array(x[500:]) for x in (ours, theirs, q))
+    busy = q > 2
+    assert busy.mean() > 0.8 and ours[busy].mean() > 0.1        # a queue of a few hundred ms
+    diff = ours[busy] - theirs[busy]
+    assert np.median(diff) == pytest.approx(1 / 250.0, abs=1e-6)
+    assert np.mean(np.abs(diff - 1 / 250.0) < 5e-4) > 0.6
