@@ -42,6 +42,12 @@ PID_STATE_KEYS = {"t", "q", "q_ref", "error", "p", "u_p", "u_i", "u_d", "p_ff", 
 TELEMETRY = "/aqm_plant/telemetry"
 
 
+def plant_measurements(t_ns: int, q: float) -> tuple[float, float]:
+    """The sojourn time [s] and served packets a plant sends with a sample (``point.y``,
+    ``point.z``; PIE's default estimator uses the sojourn): made up, distinct from q/C."""
+    return 1.25 * q / 250.0, t_ns * 2.5e-7
+
+
 class Loop:
     """The plant's side of the loop: publish queue samples, collect the answers."""
 
@@ -74,6 +80,7 @@ class Loop:
         msg = PointStamped()
         msg.header.stamp = time_msg(t_ns)
         msg.point.x = q
+        msg.point.y, msg.point.z = plant_measurements(t_ns, q)
         self.pub.publish(msg)
 
     def exchange(self, samples, node, pause: float = 0.0) -> None:
@@ -98,7 +105,7 @@ def pure(params, samples, changes=None, take_over=None):
     for k, (t_ns, q) in enumerate(samples):
         if changes and k in changes:
             law.set_params(changes[k])
-        out.append(law.update(ns_to_sec(t_ns), q))
+        out.append(law.update(ns_to_sec(t_ns), q, *plant_measurements(t_ns, q)))
     return out, law
 
 
@@ -454,7 +461,7 @@ def test_parameter_sets_apply_entirely_or_change_nothing(ros_env, tmp_path):
         got, want = [], []
         for chunk, (values, accepted) in zip(chunks, SETS + [({}, True)]):
             loop.exchange(chunk, node)
-            want += [law.update(ns_to_sec(t), q) for t, q in chunk]
+            want += [law.update(ns_to_sec(t), q, *plant_measurements(t, q)) for t, q in chunk]
             if not values:
                 break
             before = probe.get_parameters(NODE, ALL_NAMES)

@@ -90,9 +90,12 @@ def test_real_time_publishes_every_sample_with_exact_stamps(ros_env, tmp_path, r
         assert clocks == stamps
         tel = last_telemetry(probe)
         for key in ("t", "q", "W", "R", "p", "p_applied", "throughput", "utilisation",
-                    "arrival_rate", "drops", "N", "C", "Tp", "invalid_p", "lockstep_misses"):
+                    "arrival_rate", "drops", "N", "C", "Tp", "invalid_p", "lockstep_misses",
+                    "head_sojourn", "served"):
             assert key in tel, key
         assert tel["t"] == 2.99 and tel["p"] == 0.1 and tel["q"] == msgs[-1].point.x
+        # the queue sample carries the sojourn time and the served packets too (PIE's estimators)
+        assert tel["head_sojourn"] == msgs[-1].point.y > 0.0 and tel["served"] == msgs[-1].point.z > 0.0
 
 
 def test_real_time_waits_for_the_controller_and_every_sample_is_answered(ros_env, tmp_path):

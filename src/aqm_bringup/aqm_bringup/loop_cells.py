@@ -101,7 +101,7 @@ def plant_loop(plant: Mapping[str, Any], controller: Mapping[str, Any]) -> dict[
     """The closed loop without the controller-state columns: the plant's telemetry and ``p``.
 
     The loop of :func:`aqm_bringup.closed_loop.simulate` (``tune=False``) through
-    :meth:`aqm_plant.simulator.PlantSimulator.run`: ``p = law.update(t_k, q_k)``
+    :meth:`aqm_plant.simulator.PlantSimulator.run`: ``p = law.update(t_k, q_k, head_sojourn_k, served_k)``
     (with the law's marking code) answers sample k and is in force from t_k on; the same trajectory bit for
     bit (tested), at about half the cost (no per-sample state rows).  Columns:
     the telemetry keys (the plant's ``p`` as ``p_plant``) and ``p``, the answers.
@@ -117,7 +117,7 @@ def plant_loop(plant: Mapping[str, Any], controller: Mapping[str, Any]) -> dict[
     answers: list[float] = []
 
     def answer(sample) -> tuple[float, float]:
-        p = law.update(sample["t"], sample["q"])
+        p = law.update(sample["t"], sample["q"], sample["head_sojourn"], sample["served"])
         answers.append(p)
         return p, law.marking
 

@@ -21,8 +21,18 @@ Hollot et al.'s discrete PI (``law = 'pi_hollot'``)
     loop): the first sample starts from p[k-1] = p* (the p in force) and
     q[k-1] = q[k], so it answers p* and the next increments follow.
 
-PIE (``law = 'pie'``, RFC 8033 sections 4.1-4.4 and 5.5)
-    queue delay qdelay = q / C.  Every T_UPDATE (``pie.t_update``)::
+PIE (``law = 'pie'``, RFC 8033 sections 4.1-4.4, 5.2 and 5.5)
+    queue delay qdelay, by ``pie.qdelay_estimator``: ``sojourn`` (default), the
+    plant's sojourn time of the packet that left its queue last (the sample's
+    ``sojourn``: the timestamp estimate of RFC 8033 4.3, what ns-3's PieQueueDisc
+    and Linux's sch_pie use by default; q/C when a sample has none, counted in
+    ``sojourn_missing``); ``capacity``, q / C with the configured C (Little's law
+    with the capacity for the departure rate); ``dequeue_rate``, q / avg_dq_rate,
+    the departure rate measured in cycles from the plant's served-packet count (the
+    sample's ``served``; RFC 8033 5.2 as ns-3's PieQueueDisc runs it, at sample
+    resolution: a cycle starts when q >= dq_threshold and ends once dq_threshold
+    packets have been served, avg_dq_rate <- (1 - w) avg_dq_rate + w rate; 0 delay
+    until the first cycle ends).  Every T_UPDATE (``pie.t_update``)::
 
         p = alpha (qdelay - QDELAY_REF) + beta (qdelay - qdelay_old)
         p /= 2048, 512, 128, 32, 8, 2 if drop_prob < 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1
@@ -164,7 +174,8 @@ class PIE(Law):
     """Proportional Integral controller Enhanced, RFC 8033, driven by queue samples."""
 
     name = "pie"
-    PARAMETERS = ("C", "pie.target", "pie.alpha", "pie.beta", "pie.max_burst")
+    PARAMETERS = ("C", "pie.target", "pie.alpha", "pie.beta", "pie.max_burst", "pie.qdelay_estimator",
+                  "pie.dq_threshold", "pie.dq_weight")
 
     #: RFC 8033 4.1: no random drop while the queue holds at most a couple of packets
     SAFEGUARD_PACKETS = 2.0
@@ -193,9 +204,55 @@ class PIE(Law):
         self.updates = 0
         self._anchor: float | None = None
         self._n = 0
+        #: samples whose measurement the estimator needed was missing (q/C taken instead;
+        #: counted over the law's life, like invalid_samples)
+        self.sojourn_missing = getattr(self, "sojourn_missing", 0)
+        self.served_missing = getattr(self, "served_missing", 0)
+        # the dequeue-rate estimator: the average rate [packets/s] (0: none yet) and the
+        # cycle in progress, (t [s], served [packets]) at its start (None: no cycle)
+        self.avg_dq_rate = 0.0
+        self._cycle: tuple[float, float] | None = None
+        self._served_prev: float | None = None
 
     def _rebase(self) -> None:
         self._anchor = None
+        self._cycle = None
+
+    def _estimate(self, t: float, q: float) -> float:
+        """The queue delay [s] of this sample by the configured estimator."""
+        est = self.qdelay_estimator
+        if est == "sojourn":
+            s = self.sojourn
+            if s is not None and 0.0 <= s < math.inf:
+                return float(s)
+            self.sojourn_missing += 1
+        elif est == "dequeue_rate":
+            served = self.served
+            if served is not None and 0.0 <= served < math.inf:
+                self._measure_dequeue_rate(t, q, float(served))
+                return q / self.avg_dq_rate if self.avg_dq_rate > 0.0 else 0.0
+            self.served_missing += 1
+        return q / self.C
+
+    def _measure_dequeue_rate(self, t: float, q: float, served: float) -> None:
+        """RFC 8033 5.2 (as ns-3's PieQueueDisc): a cycle starts when q >= dq_threshold and
+        ends once dq_threshold packets have been served; each finished cycle's rate enters
+        the average with weight dq_weight (the first one is taken as it is)."""
+        if self._served_prev is not None and served < self._served_prev:
+            self._cycle = None                  # the plant's count restarted
+        self._served_prev = served
+        thr = self.dq_threshold
+        if self._cycle is None:
+            if q >= thr:
+                self._cycle = (t, served)
+            return
+        t0, s0 = self._cycle
+        count = served - s0
+        if count >= thr and t > t0:
+            rate = count / (t - t0)
+            w = self.dq_weight
+            self.avg_dq_rate = rate if self.avg_dq_rate == 0.0 else (1.0 - w) * self.avg_dq_rate + w * rate
+            self._cycle = (t, served) if q > thr else None
 
     def _update(self, qdelay: float) -> None:
         """One RFC 8033 drop-probability update (sections 4.2, 4.4, 5.5)."""
@@ -208,12 +265,22 @@ class PIE(Law):
             dp *= 0.98
         dp = min(max(dp, 0.0), 1.0)
         self.burst_allowance = max(0.0, self.burst_allowance - self.t_update)
+        half = 0.5 * self.target
+        if (self.qdelay_estimator == "dequeue_rate" and self.avg_dq_rate > 0.0 and dp == 0.0
+                and qdelay < half and self.qdelay_old < half):
+            # congestion over: the next cycle measures afresh (ns-3's CalculateP, once there
+            # is an estimate to forget)
+            self.avg_dq_rate = 0.0
+            self._cycle = None
         self.qdelay_old = qdelay
         self.drop_prob = dp
         self.updates += 1
 
     def _sample(self, t: float, q: float, dt: float | None) -> float:
-        qdelay = q / self.C
+        return self._answer(t, q, self._estimate(t, q))
+
+    def _answer(self, t: float, q: float, qdelay: float) -> float:
+        """The due updates with this sample's delay, then the published p."""
         if self._anchor is None:          # first sample, or after a gap: (re)start the timer
             self._anchor = t
             self._n = 0
@@ -243,17 +310,20 @@ class PIE(Law):
         return self.clip(p)
 
     def _take_over(self, t: float, q: float, p: float) -> float:
+        qdelay = self._estimate(t, q)
         if p > 0.0:
             self.drop_prob = p
-            self.qdelay_old = q / self.C
+            self.qdelay_old = qdelay
             self.burst_allowance = 0.0
-        return self._sample(t, q, None)
+        return self._answer(t, q, qdelay)
 
     def _state(self) -> dict[str, Any]:
         return {"q_ref": self.target * self.C, "error": self.q - self.target * self.C,
                 "qdelay": self.qdelay, "target": self.target, "qdelay_old": self.qdelay_old,
                 "drop_prob": self.drop_prob, "burst_allowance": self.burst_allowance,
-                "updates": float(self.updates)}
+                "updates": float(self.updates), "avg_dq_rate": self.avg_dq_rate,
+                "sojourn_missing": float(self.sojourn_missing),
+                "served_missing": float(self.served_missing)}
 
 
 def red_probability(avg: float, min_th: float, max_th: float, max_p: float,

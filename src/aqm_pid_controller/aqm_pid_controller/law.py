@@ -3,6 +3,7 @@
 Pure Python (no rclpy).  A law is driven one queue sample at a time::
 
     p = law.update(t, q)        # t [s] = ns_to_sec(stamp), q [packets]
+    p = law.update(t, q, sojourn, served)   # with the plant's queue measurements (PIE uses them)
 
 and :meth:`Law.update` decides, before the law's own mathematics runs, what
 kind of sample it is (``law.kind`` after the call):
@@ -99,6 +100,11 @@ class Law:
         self.values: dict[str, Any] = values
         self.samples = 0
         self.invalid_samples = 0
+        #: the plant's measurements that came with the last valid sample (None: not given):
+        #: the sojourn time of the packet that left its queue last [s] and the packets its link
+        #: has served so far (queue_length point.y, point.z; docs/interfaces.md)
+        self.sojourn: float | None = None
+        self.served: float | None = None
         self.resets = 0
         self.gaps = 0
         #: how a router that marks packet by packet should space the marks (RED only;
@@ -175,13 +181,21 @@ class Law:
         """``p`` clamped to the output limits [p_min, p_max]."""
         return clamp(p, self.p_min, self.p_max)
 
-    def update(self, t: float, q: float) -> float:
-        """Process the queue sample q [packets] stamped t [s]; return p in [p_min, p_max]."""
+    def update(self, t: float, q: float, sojourn: float | None = None,
+               served: float | None = None) -> float:
+        """Process the queue sample q [packets] stamped t [s]; return p in [p_min, p_max].
+
+        ``sojourn`` [s] and ``served`` [packets]: the plant's measurements with the sample
+        (the sojourn time of the packet that left its queue last, the packets its link has
+        served so far), which PIE's queue-delay estimators use (:attr:`sojourn`,
+        :attr:`served`); the other laws ignore them.  None: not given.
+        """
         # comparisons are False for NaN: this also refuses q = nan
         if not (0.0 <= q <= self.q_max and -math.inf < t < math.inf):
             self.invalid_samples += 1
             self.kind = "invalid"
             return self._p
+        self.sojourn, self.served = sojourn, served
         t_prev = self._t_prev
         dt: float | None = None
         if t_prev is None:

@@ -5,10 +5,12 @@ A thin adapter around :func:`aqm_pid_controller.registry.make_law` and
 docs/interfaces.md, details: docs/controller.md):
 
 - subscribes ``queue_length`` (geometry_msgs/PointStamped, ``point.x`` = q
-  [packets], ``header.stamp`` = sample time) and answers every sample, valid
+  [packets], ``point.y`` = the sojourn time of the packet that left the queue
+  last [s], ``point.z`` = the packets the link has served [packets],
+  ``header.stamp`` = sample time) and answers every sample, valid
   or not, with one ``mark_probability`` (PointStamped, ``point.x`` = p,
   ``point.y`` = the law's marking code, ``header.stamp`` = the sample's stamp,
-  a zero stamp included), computed as ``law.update(ns_to_sec(stamp_ns), q)``,
+  a zero stamp included), computed as ``law.update(ns_to_sec(stamp_ns), q, y, z)``,
   exactly as ``aqm simulate`` does; the answer is published before any
   bookkeeping;
 - a zero stamp is t = 0, the first sample of a run (a plant's sample 0); a
@@ -96,7 +98,8 @@ class ControllerNode(Node):
             self._zero_base_ns = None
         sup = self.sup
         failsafe = sup.failsafe
-        p = sup.answer(t, msg.point.x, info.get("publication_sequence_number"))
+        point = msg.point
+        p = sup.answer(t, point.x, info.get("publication_sequence_number"), point.y, point.z)
         self._publish(stamp, p)
         # everything below comes after the answer is out
         sup.answered(ns_to_sec(self._clock.now().nanoseconds), received, time.perf_counter())

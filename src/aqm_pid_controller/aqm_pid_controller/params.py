@@ -24,7 +24,7 @@ from typing import Any, Mapping
 
 from aqm_common.params import ParamSpec
 
-__all__ = ["SPECS", "LAWS", "ANTI_WINDUP", "RED_SPACING", "check", "GAIN_LIMIT", "Q_LIMIT",
+__all__ = ["SPECS", "LAWS", "ANTI_WINDUP", "RED_SPACING", "PIE_QDELAY", "check", "GAIN_LIMIT", "Q_LIMIT",
            "TIME_LIMIT", "C_MIN", "I_LIMIT"]
 
 #: the control laws selectable with ``law``
@@ -33,6 +33,10 @@ LAWS = ("pid", "pi_hollot", "pie", "red")
 ANTI_WINDUP = ("back_calculation", "conditional_integration", "none")
 #: how a router that marks packet by packet spaces RED's marks (docs/controller.md)
 RED_SPACING = ("count", "wait", "none")
+#: PIE's queue-delay estimators (docs/controller.md): the sojourn time the plant measures (what
+#: ns-3's PieQueueDisc and Linux's sch_pie use by default), q/C with the configured C, and
+#: q over the dequeue rate measured from the plant's served-packet count (RFC 8033 5.2)
+PIE_QDELAY = ("sojourn", "capacity", "dequeue_rate")
 
 #: largest |gain| (kp, ki, kd, pi.a, pi.b, pie.alpha, pie.beta); a gain of 1 per packet
 #: already saturates p with one packet of error
@@ -117,6 +121,17 @@ SPECS = [
     ParamSpec("pie.max_burst", 0.15, "PIE's burst allowance MAX_BURST", unit="s", **_TIME),
     ParamSpec("pie.cap_drop_adjustment", True, "PIE: limit an increase of drop_prob to 0.02 "
               "per update once drop_prob >= 0.1 (RFC 8033 section 5.5)"),
+    ParamSpec("pie.qdelay_estimator", "sojourn", "PIE's queue-delay estimate: 'sojourn' (the "
+              "plant's sojourn time of the packet leaving its queue, queue_length point.y: what "
+              "ns-3's PieQueueDisc and Linux's sch_pie use by default), 'capacity' (q/C with the "
+              "configured C) or 'dequeue_rate' (q over the dequeue rate measured from the plant's "
+              "served packets, point.z; RFC 8033 section 5.2)", choices=PIE_QDELAY),
+    ParamSpec("pie.dq_threshold", 16384.0 / 1500.0, "PIE's dequeue-rate estimator: queue length that "
+              "starts a measurement cycle, and packets served that end it (RFC 8033's 16 KB in "
+              "1500-byte packets)", unit="packets", min=0.0, min_exclusive=True, max=Q_LIMIT),
+    ParamSpec("pie.dq_weight", 0.5, "PIE's dequeue-rate estimator: weight of a new measurement in "
+              "the average rate (ns-3's PieQueueDisc 0.5; Linux's sch_pie 1/8)", min=0.0,
+              min_exclusive=True, max=1.0),
     ParamSpec("red.w_q", 0.002, "RED's queue weight w_q per packet arrival", min=0.0, max=1.0,
               min_exclusive=True),
     ParamSpec("red.min_th", 5.0, "RED's min_th", unit="packets", min=0.0, max=Q_LIMIT),

@@ -6,8 +6,8 @@ Pure Python (no rclpy).  The node and ``aqm simulate`` use a law the same way::
     from aqm_pid_controller.registry import make_law
 
     law = make_law({"kp": 3.845e-3, "ki": 1.48e-3, "kd": 2.091e-3, "q_ref": 100.0})
-    for t_ns, q in samples:
-        p = law.update(ns_to_sec(t_ns), q)
+    for t_ns, q, sojourn, served in samples:   # (PIE's estimators use the last two)
+        p = law.update(ns_to_sec(t_ns), q, sojourn, served)
 
 so that both compute bit-identical p from the same samples.
 """

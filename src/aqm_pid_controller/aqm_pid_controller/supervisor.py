@@ -29,7 +29,7 @@ ROS wrapper rather than in the PID:
 
 One sample in the node::
 
-    p = sup.answer(t, q, sequence=seq)     # the decision
+    p = sup.answer(t, q, sequence=seq, sojourn=y, served=z)   # the decision
     ...publish p...
     sup.answered(arrival, received)        # bookkeeping after the answer is out
     if sup.state_due(): ...publish sup.state()...
@@ -138,8 +138,12 @@ class LawSupervisor:
         self._configure()
 
     # ----------------------------------------------------------------- one sample
-    def answer(self, t: float, q: float, sequence: int | None = None) -> float:
+    def answer(self, t: float, q: float, sequence: int | None = None, sojourn: float | None = None,
+               served: float | None = None) -> float:
         """The answer to the queue sample q [packets] stamped t [s]: p in [p_min, p_max].
+
+        ``sojourn`` [s] and ``served`` [packets]: the plant's measurements with the sample
+        (``queue_length`` ``point.y`` and ``point.z``), for :meth:`Law.update`.
 
         ``sequence``: the publication sequence number of the sample's message
         (None or :data:`SEQUENCE_UNSUPPORTED` when the middleware gives none);
@@ -157,7 +161,7 @@ class LawSupervisor:
         first = self._takeover_open and law.samples == 0
         if first and self._offered is not None:
             law.take_over(self._offered)
-        p = law.update(t, q)
+        p = law.update(t, q, sojourn, served)
         self._valid = law.kind != "invalid"
         if self._valid:
             if first:

@@ -59,8 +59,76 @@ def test_pi_q_ref_change_acts_through_the_integral_part_only():
 
 
 # ------------------------------------------------------------------ PIE (RFC 8033)
+#: the hand sequences below use q/C for the delay (the estimators have their own tests)
 PIE = {"law": "pie", "C": 100.0, "pie.target": 0.02, "pie.t_update": 0.01, "pie.alpha": 0.125,
-       "pie.beta": 1.25, "pie.max_burst": 0.0}
+       "pie.beta": 1.25, "pie.max_burst": 0.0, "pie.qdelay_estimator": "capacity"}
+
+
+def test_pie_estimates_the_delay_as_its_reference_implementations_do_by_default():
+    """ns-3's PieQueueDisc (UseDequeueRateEstimator false) and Linux's sch_pie
+    (dq_rate_estimator false) take the sojourn time of the packet they dequeue: the plant's
+    ``sojourn`` with the sample, not q/C."""
+    law = make_law({"law": "pie"})
+    assert law.qdelay_estimator == "sojourn"
+    sojourn = make_law({**PIE, "pie.qdelay_estimator": "sojourn"})
+    ts = stamps(6, 10_000_000)
+    # q = 5 packets (q/C = 0.05 s), but the packet leaving waited 0.08 s: the RFC's update with 0.08
+    got = [sojourn.update(t, 5.0, 0.08) for t in ts]
+    a = (0.125 * 0.06 + 1.25 * 0.08) / 2048
+    b = 0.125 * 0.06 / 128
+    assert got[:3] == pytest.approx([0.0, a, a + b], rel=1e-12)
+    assert sojourn.state()["qdelay"] == 0.08 and sojourn.state()["sojourn_missing"] == 0.0
+    # with the sojourn equal to q/C it is the capacity estimator, bit for bit
+    cap, soj = make_law(PIE), make_law({**PIE, "pie.qdelay_estimator": "sojourn"})
+    qs = [0.0, 3.0, 7.0, 12.0, 9.0, 4.0, 1.0, 15.0]
+    assert [soj.update(t, q, q / 100.0) for t, q in zip(stamps(8, 10_000_000), qs)] == run(
+        cap, stamps(8, 10_000_000), qs)
+
+
+@pytest.mark.parametrize("missing", [None, float("nan"), -0.1, float("inf")])
+def test_pie_without_a_sojourn_time_takes_q_over_C_and_counts_it(missing):
+    soj, cap = make_law({**PIE, "pie.qdelay_estimator": "sojourn"}), make_law(PIE)
+    ts, qs = stamps(5, 10_000_000), [6.0, 8.0, 9.0, 12.0, 5.0]
+    assert [soj.update(t, q, missing) for t, q in zip(ts, qs)] == run(cap, ts, qs)
+    assert soj.state()["sojourn_missing"] == 5.0
+
+
+def test_pie_dequeue_rate_estimator():
+    """RFC 8033 5.2 as ns-3 runs it, on the sample clock: a cycle starts at q >= dq_threshold
+    and ends once dq_threshold packets were served; its rate enters the average with weight
+    dq_weight; the delay is q / avg_dq_rate (0 before the first estimate)."""
+    law = make_law({**PIE, "pie.qdelay_estimator": "dequeue_rate", "pie.dq_threshold": 10.0,
+                    "pie.dq_weight": 0.5})
+    ts = stamps(40, 10_000_000)
+    served = 0.0
+    delays, rates = [], []
+    for k, t in enumerate(ts):
+        law.update(t, 30.0, None, served)
+        delays.append(law.state()["qdelay"])
+        rates.append(law.state()["avg_dq_rate"])
+        served += 2.0 if k < 5 else 1.0          # 200 packets/s, then 100
+    # cycle 1: started at sample 0; 10 packets served by sample 5 (0.05 s): 200 packets/s
+    assert delays[:5] == [0.0] * 5 and delays[5] == pytest.approx(30.0 / 200.0, rel=1e-12)
+    # cycle 2 restarts at sample 5 (q > threshold): 10 packets by sample 15 at 100 packets/s
+    assert delays[6:15] == [delays[5]] * 9
+    assert rates[15] == pytest.approx(0.5 * 200.0 + 0.5 * 100.0, rel=1e-12)
+    assert delays[15] == pytest.approx(30.0 / 150.0, rel=1e-12)
+    assert rates[25] == pytest.approx(0.5 * 150.0 + 0.5 * 100.0, rel=1e-12)
+    # a served count that goes backwards (a restarted plant) starts a new cycle there
+    law.update(ts[-1] + 0.01, 30.0, None, 0.0)
+    law.update(ts[-1] + 0.02, 30.0, None, 5.0)
+    assert law._cycle == (pytest.approx(ts[-1] + 0.01), 0.0)
+    # without the served count: q/C, counted
+    law.update(ts[-1] + 0.03, 30.0)
+    assert law.state()["qdelay"] == 0.3 and law.state()["served_missing"] == 1.0
+
+
+def test_pie_dequeue_rate_needs_a_queue_to_measure():
+    """Below dq_threshold no cycle starts: no estimate, delay 0 (ns-3's missing-init case)."""
+    law = make_law({**PIE, "pie.qdelay_estimator": "dequeue_rate", "pie.dq_threshold": 10.0})
+    for k, t in enumerate(stamps(30, 10_000_000)):
+        law.update(t, 9.0, None, 3.0 * k)
+    assert law.state()["qdelay"] == 0.0 and law.state()["avg_dq_rate"] == 0.0
 
 
 def test_pie_auto_tuning_table():

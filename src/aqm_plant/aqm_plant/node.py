@@ -116,6 +116,8 @@ class PlantNode(Node):
         self._telemetry.publish(t_ns, sample)
         self._q_msg.header.stamp = stamp
         self._q_msg.point.x = sample["q"]
+        self._q_msg.point.y = sample["head_sojourn"]   # what PIE's default estimator needs
+        self._q_msg.point.z = sample["served"]
         self._q_pub.publish(self._q_msg)
         # after the sample: what the controller answers does not depend on its clock
         self._clock_msg.clock = stamp
