@@ -1,10 +1,12 @@
 """``aqm validate``: the three plant models side by side, packet-level TCP as the reference.
 
 Cases (:data:`CASES`: networks (N, C, Tp, q0), the plant running the network the
-controller is designed for) x laws (``red``, ``pie``, ``pid``: RED and PIE set for
-the case as ``aqm compare`` sets them, the tuner's certified optimum designed for
-the case) x plant models (``packet`` where ns-3 is installed, ``fluid``, ``flows``)
-x seeds.  The design cells are ``aqm compare``'s
+controller is designed for) x laws (``red``, ``red_wait``, ``pie``, ``pid``: RED and
+PIE set for the case as ``aqm compare`` sets them, RED also with ns-3's ``wait``
+spacing of its marks, the tuner's certified optimum designed for the case) x plant
+models (``packet`` where ns-3 is installed, ``fluid``, ``flows``, and ``native``:
+the packet plant's network with ns-3's own queue disc for the law instead of the
+controller, :mod:`aqm_bringup.native`, for RED and PIE) x seeds.  The design cells are ``aqm compare``'s
 (:func:`aqm_bringup.compare.design_cell`); the loop cell :func:`validate_cell` runs
 the in-process closed loop (:func:`aqm_bringup.loop_cells.plant_loop`) and
 summarises the run after the transient (t >= ``transient`` s): mean queue, queue
@@ -43,17 +45,25 @@ CASES: dict[str, tuple[float, float, float, float]] = {
     "n50": (50.0, 300.0, 0.2, 100.0),
     "n60": (60.0, 3750.0, 0.2, 175.0),
 }
-#: law -> the ``aqm compare`` entry that sets it up for the case
-LAWS = {"red": "red", "pie": "pie", "pid": "optimum"}
-#: the plant models, the reference first
-MODELS = ("packet", "fluid", "flows")
+#: law -> (the ``aqm compare`` entry that sets it up for the case, controller values on top)
+LAWS: dict[str, tuple[str, dict[str, Any]]] = {
+    "red": ("red", {}), "red_wait": ("red", {"red.spacing": "wait"}), "pie": ("pie", {}),
+    "pid": ("optimum", {})}
+#: the plant models, the reference first; ``native`` runs only the laws ns-3 has (:data:`NATIVE`)
+MODELS = ("packet", "fluid", "flows", "native")
+#: the laws with a native ns-3 queue disc (docs/validation.md's ``ns-3 native`` column)
+NATIVE = ("red", "red_wait", "pie")
 #: metric -> (header, unit, format)
 METRICS = {"q_mean": ("mean queue", "packets", ".4g"), "q_std": ("queue std", "packets", ".3g"),
            "signal_rate": ("signal rate", "signals/packet", ".3g"), "W_mean": ("mean window", "packets", ".3g")}
 #: PIE's ECN threshold (RFC 8033 section 5.1, mark_ecnth): above it PIE drops even ECN-capable packets
 PIE_MARK_ECNTH = 0.1
-#: the targets of issue 10: model -> (metrics, laws, relative tolerance)
-TARGETS = {"flows": (tuple(METRICS), tuple(LAWS), 0.15), "fluid": (("q_mean", "W_mean"), ("red",), 0.10)}
+#: the targets: model -> (reference model, metrics, laws, relative tolerance); issue 10's for the
+#: fluid and per-flow models against the packet plant, issue 18's for the project's PIE on the
+#: packet plant against ns-3's own PieQueueDisc on the same network
+TARGETS = {"flows": ("packet", tuple(METRICS), tuple(LAWS), 0.15),
+           "fluid": ("packet", ("q_mean", "W_mean"), ("red",), 0.10),
+           "packet": ("native", ("q_mean", "q_std", "signal_rate"), ("pie",), 0.10)}
 
 
 # ---------------------------------------------------------------------------- the cell
@@ -61,29 +71,36 @@ def validate_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     """One closed loop in-process, summarised after the transient; plus a decimated trajectory.
 
     ``spec``: ``values`` ({node: {parameter: value}}), ``q_ref`` [packets],
-    ``transient_end`` [s], ``trace_points``.  Returns ``{"metrics": {...}, "trace":
-    {"t", "q", "W"}}``; the metrics (over t >= transient_end) are ``q_mean``,
-    ``q_std`` [packets], ``signal_rate`` [signals/packet], ``W_mean`` [packets],
-    ``p_mean`` (the controller's p), ``in_band`` (fraction of samples with q within
-    +-10 % of q_ref), ``marks``, ``drops``, ``timeouts`` [events, where the plant
-    counts them], and ``pW2`` = signal_rate * W_mean^2 (the fluid model's
-    equilibrium puts p W^2 at 2).
+    ``transient_end`` [s], ``trace_points``, ``native`` (true: ns-3's own queue disc
+    for the law instead of the controller, :func:`aqm_bringup.native.native_loop`).
+    Returns ``{"metrics": {...}, "trace": {"t", "q", "W"}}``; the metrics (over t >=
+    transient_end) are ``q_mean``, ``q_std``, ``q_p5``, ``q_p95`` [packets],
+    ``signal_rate`` [signals/packet], ``signals_per_s`` [signals/s], ``W_mean``
+    [packets], ``p_mean`` (the controller's p; NaN for native), ``in_band``
+    (fraction of samples with q within +-10 % of q_ref), ``utilisation`` (mean),
+    ``marks``, ``drops``, ``timeouts`` [events, where the plant counts them], and
+    ``pW2`` = signal_rate * W_mean^2 (the fluid model's equilibrium puts p W^2 at 2).
     """
     from .loop_cells import _decimate, plant_loop, run_metrics
+    from .native import native_loop
     from .stack_config import load_stack_config
 
     config = load_stack_config(None, spec["values"])
-    trace = plant_loop(config.plant, config.controller)
+    trace = (native_loop if spec.get("native") else plant_loop)(config.plant, config.controller)
     q_ref = float(spec["q_ref"])
     t0 = float(spec["transient_end"])
     m = run_metrics(trace, q_ref, transient_end=t0)
     t = np.asarray(trace["t"], dtype=float)
     after = t >= t0
     q, W = np.asarray(trace["q"], dtype=float)[after], np.asarray(trace["W"], dtype=float)[after]
+    span = float(t[after][-1] - t[after][0])
     out = {"q_mean": float(q.mean()), "q_std": float(q.std()), "W_mean": float(W.mean()),
+           "q_p5": float(np.percentile(q, 5)), "q_p95": float(np.percentile(q, 95)),
            "signal_rate": m.get("signal_rate", math.nan),
+           "signals_per_s": m.get("signals", math.nan) / span if span > 0 else math.nan,
            "p_mean": float(np.asarray(trace["p"], dtype=float)[after].mean()),
            "in_band": float(np.mean(np.abs(q - q_ref) <= 0.1 * q_ref)),
+           "utilisation": float(np.asarray(trace["utilisation"], dtype=float)[after].mean()),
            "timeouts": m.get("timeouts", math.nan)}
     idx = np.flatnonzero(after)
     for key in ("marks", "drops", "fast_recoveries"):
@@ -130,9 +147,10 @@ class ValidationResult:
         vals = [v for v in vals if math.isfinite(v)]
         return float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
 
-    def rel(self, case: str, law: str, model: str, metric: str) -> float:
-        """Relative error of a model's mean against the packet-level plant's (NaN without it)."""
-        ref = self.mean(case, law, "packet", metric)
+    def rel(self, case: str, law: str, model: str, metric: str, reference: str = "packet") -> float:
+        """Relative error of a model's mean against the reference model's (by default the
+        packet-level plant's; NaN without it)."""
+        ref = self.mean(case, law, reference, metric)
         x = self.mean(case, law, model, metric)
         return (x - ref) / abs(ref) if math.isfinite(ref) and ref != 0 else math.nan
 
@@ -174,7 +192,7 @@ def validate(cases: Sequence[str], laws: Sequence[str], models: Sequence[str], s
     failures: list[dict] = []
     try:
         dkeys = [(c, law) for c in cases for law in laws]
-        dspecs = [{"entry": LAWS[law], "tuner": values[c][TUNER_NODE], "controller": values[c][CONTROLLER_NODE],
+        dspecs = [{"entry": LAWS[law][0], "tuner": values[c][TUNER_NODE], "controller": values[c][CONTROLLER_NODE],
                    "plant": values[c][PLANT_NODE], "options": {}} for c, law in dkeys]
         douts = run_cells(DESIGN_CELL, dspecs, executor=executor, cache=cache, fresh=fresh,
                           labels=[f"design {c} / {law}" for c, law in dkeys], progress=progress)
@@ -191,17 +209,21 @@ def validate(cases: Sequence[str], laws: Sequence[str], models: Sequence[str], s
             if (c, law) not in designs:
                 continue
             v = values[c]
-            ctl = {**v[CONTROLLER_NODE], **designs[(c, law)]["values"]}
+            ctl = {**v[CONTROLLER_NODE], **designs[(c, law)]["values"], **LAWS[law][1]}
             for model in models:
+                if model == "native" and law not in NATIVE:
+                    continue
                 for seed in seeds:
                     law_values = {k: x for k, x in law_plant_values(law).items() if k not in own_plant}
-                    pl = {**v[PLANT_NODE], **law_values, "model": model, "seed": int(seed)}
+                    pl = {**v[PLANT_NODE], **law_values, "model": "packet" if model == "native" else model,
+                          "seed": int(seed)}
                     lspecs.append({"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
-                                   "q_ref": float(v[TUNER_NODE]["q0"]),
+                                   "q_ref": float(v[TUNER_NODE]["q0"]), "native": model == "native",
                                    "transient_end": float(min(transient, 0.5 * duration)), "trace_points": 1000})
                     lkeys.append((c, law, model, int(seed)))
-        # the slow packet-level cells first, so that both cores stay busy to the end
-        order = sorted(range(len(lkeys)), key=lambda i: (lkeys[i][2] != "packet", -CASES[lkeys[i][0]][1]))
+        # the slow ns-3 cells first, so that both cores stay busy to the end
+        order = sorted(range(len(lkeys)), key=lambda i: (lkeys[i][2] not in ("packet", "native"),
+                                                          -CASES[lkeys[i][0]][1]))
         louts = run_cells(VALIDATE_CELL, [lspecs[i] for i in order], executor=executor, cache=cache,
                           fresh=fresh, labels=["{} / {} / {} / seed {}".format(*lkeys[i]) for i in order],
                           progress=progress)
@@ -234,12 +256,21 @@ def _pct(x: float) -> str:
     return "-" if not math.isfinite(x) else f"{100 * x:+.0f} %"
 
 
+def comparisons(models: Sequence[str]) -> list[tuple[str, str]]:
+    """The (model, reference) pairs of the table's error columns: each model against the
+    packet plant, and the packet plant (the project's law) against ns-3's native one."""
+    out = [(m, "packet") for m in models if m not in ("packet", "native")] if "packet" in models else []
+    if "packet" in models and "native" in models:
+        out.append(("packet", "native"))
+    return out
+
+
 def table_rows(res: ValidationResult) -> tuple[list[str], list[list[str]]]:
-    """The validation table: header and rows (case, law, metric, each model's mean, errors vs packet)."""
-    others = [m for m in res.models if m != "packet"]
+    """The validation table: header and rows (case, law, metric, each model's mean, the errors
+    of :func:`comparisons`)."""
+    pairs = comparisons(res.models)
     header = ["case", "law", "metric"] + [_NAMES[m] for m in res.models]
-    if "packet" in res.models:
-        header += [f"{_NAMES[m]} vs packet" for m in others]
+    header += [f"{_NAMES[m]} vs {_NAMES[r]}" for m, r in pairs]
     rows = []
     for c in res.cases:
         N, C, Tp, q0 = CASES[c]
@@ -250,13 +281,12 @@ def table_rows(res: ValidationResult) -> tuple[list[str], list[list[str]]]:
                     x, s = res.mean(c, law, m, metric), res.spread(c, law, m, metric)
                     noise = s <= 1e-9 * abs(x)            # equal runs up to rounding: no spread
                     row.append(fmt(x, spec) + ("" if noise or not s > 0 else f" ± {fmt(s, '.2g')}"))
-                if "packet" in res.models:
-                    row += [_pct(res.rel(c, law, m, metric)) for m in others]
+                row += [_pct(res.rel(c, law, m, metric, r)) for m, r in pairs]
                 rows.append(row)
     return header, rows
 
 
-_NAMES = {"packet": "packet", "fluid": "fluid", "flows": "per-flow"}
+_NAMES = {"packet": "packet", "fluid": "fluid", "flows": "per-flow", "native": "ns-3 native"}
 
 
 def _text_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -273,17 +303,15 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 def target_check(res: ValidationResult) -> list[tuple[str, str, str, str, float, bool]]:
     """Every (model, case, law, metric) a target names: (model, case, law, metric, error, met)."""
     out = []
-    if "packet" not in res.models:
-        return out
-    for model, (metrics, laws, tol) in TARGETS.items():
-        if model not in res.models:
+    for model, (ref, metrics, laws, tol) in TARGETS.items():
+        if model not in res.models or ref not in res.models:
             continue
         for c in res.cases:
             for law in res.laws:
                 if law not in laws:
                     continue
                 for metric in metrics:
-                    e = res.rel(c, law, model, metric)
+                    e = res.rel(c, law, model, metric, ref)
                     out.append((model, c, law, metric, e, bool(math.isfinite(e) and abs(e) <= tol)))
     return out
 
@@ -297,7 +325,7 @@ def plot_figures(res: ValidationResult, directory: str | os.PathLike) -> list[Pa
     plt = _pyplot()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    colours = {"packet": "k", "fluid": "C0", "flows": "C3"}
+    colours = {"packet": "k", "fluid": "C0", "flows": "C3", "native": "C2"}
     fig, axes = plt.subplots(len(res.cases), len(res.laws), figsize=(5.2 * len(res.laws), 3.0 * len(res.cases)),
                              squeeze=False, sharex=True)
     for i, c in enumerate(res.cases):
@@ -364,21 +392,29 @@ def document(res: ValidationResult, *, figures: Sequence[str], command: str, ver
              f"t >= {res.transient:g} s and averaged over the seeds {', '.join(map(str, res.seeds))} "
              "(± the spread over the seeds). The signal rate is marks plus drops per packet arriving "
              "at the queue (for the fluid model, the flow of marks sum p A dt plus the overflow). "
-             "The laws are set for each case as `aqm compare` sets them: RED with min_th = q0/2, "
-             "max_th = 3 q0/2, max_p = 2 p0, w_q = 0.002, gentle; PIE with RFC 8033's defaults and "
-             f"target q0/C, which drops (even ECN-capable packets) when its probability is above "
-             f"{PIE_MARK_ECNTH:g} (RFC 8033's mark_ecnth); the tuner's certified optimum (derived "
-             "coefficients) designed for the case. The plant runs the network the controller is "
-             "designed for.", "", md_table(header, rows), ""]
+             "The laws are set for each case as `aqm compare` sets them: `red` is RED with "
+             "min_th = q0/2, max_th = 3 q0/2, max_p = 2 p0, w_q = 0.002, gentle, its marks spaced "
+             "by Floyd's count (the controller's default `red.spacing: count`), `red_wait` the same "
+             "RED with ns-3's default wait spacing (`red.spacing: wait`); `pie` is PIE with RFC "
+             "8033's defaults and target q0/C, its queue delay the sojourn time the plant measures "
+             "(`pie.qdelay_estimator: sojourn`, the default: what ns-3's PieQueueDisc and Linux's "
+             f"sch_pie use), which drops (even ECN-capable packets) when its probability is above "
+             f"{PIE_MARK_ECNTH:g} (RFC 8033's mark_ecnth); `pid` is the tuner's certified optimum "
+             "(derived coefficients) designed for the case. The plant runs the network the "
+             "controller is designed for. `ns-3 native` is the packet plant's network with ns-3's "
+             "own queue disc for the law (RedQueueDisc, PieQueueDisc) configured from the same "
+             "parameters instead of the controller (`aqm_bringup/native.py`); `packet vs ns-3 "
+             "native` is the project's law on the packet plant against it.", "",
+             md_table(header, rows), ""]
     checks = target_check(res)
     if checks:
         lines += ["## The targets", ""]
-        for model, (metrics, laws, tol) in TARGETS.items():
+        for model, (ref, metrics, laws, tol) in TARGETS.items():
             mine = [ch for ch in checks if ch[0] == model]
             if not mine:
                 continue
             met = [ch for ch in mine if ch[5]]
-            lines.append(f"- **{_NAMES[model]}** within {100 * tol:g} % of packet on "
+            lines.append(f"- **{_NAMES[model]}** within {100 * tol:g} % of {_NAMES[ref]} on "
                          f"{', '.join(METRICS[m][0] for m in metrics)} under {', '.join(laws)}: "
                          f"{len(met)} of {len(mine)} met.")
             for _, c, law, metric, e, ok in mine:
@@ -389,12 +425,15 @@ def document(res: ValidationResult, *, figures: Sequence[str], command: str, ver
              "Over t >= the transient as above (timeouts: over the whole run, the start included); "
              "p is the controller's output, p W² the signal rate times the squared mean window (the "
              "fluid model's equilibrium puts it at 2; meaningful where the queue is steady).", "",
-             md_table(["case", "law", "model", "p (mean)", "p W² (signal rate × W²)", "timeouts (whole run)",
-                       "q within ±10 % of q0"],
+             md_table(["case", "law", "model", "p (mean)", "p W² (signal rate × W²)", "signals/s",
+                       "q p5 .. p95 [packets]", "utilisation", "timeouts (whole run)", "q within ±10 % of q0"],
                       [[c, law, _NAMES[m], fmt(res.mean(c, law, m, "p_mean"), ".3g"),
-                        fmt(res.mean(c, law, m, "pW2"), ".3g"),
+                        fmt(res.mean(c, law, m, "pW2"), ".3g"), fmt(res.mean(c, law, m, "signals_per_s"), ".3g"),
+                        f"{fmt(res.mean(c, law, m, 'q_p5'), '.3g')} .. {fmt(res.mean(c, law, m, 'q_p95'), '.3g')}",
+                        fmt(res.mean(c, law, m, "utilisation"), ".3f"),
                         fmt(res.mean(c, law, m, "timeouts"), ".3g"), fmt(res.mean(c, law, m, "in_band"), ".2f")]
-                       for c in res.cases for law in res.laws for m in res.models]), ""]
+                       for c in res.cases for law in res.laws for m in res.models
+                       if (c, law, m) in res.metrics]), ""]
     lines += extra
     if figures:
         lines += ["## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
@@ -416,7 +455,8 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
         f"{c} = (N, C, Tp, q0) = {tuple(float(x) for x in v)}" for c, v in CASES.items()) + ")")
     p.add_argument("--laws", metavar="LIST", help=f"comma-separated laws (default {','.join(LAWS)})")
     p.add_argument("--models", metavar="LIST",
-                   help="comma-separated plant models (default: packet where ns-3 is installed, fluid, flows)")
+                   help="comma-separated plant models (default: packet and native where ns-3 is installed, "
+                        "fluid, flows; native: ns-3's own queue disc for RED and PIE on the packet plant's network)")
     p.add_argument("--seeds", default="3", metavar="N|LIST", help="seeds 1..N, or a list (default 3)")
     p.add_argument("--duration", type=float, default=100.0, metavar="S", help="simulated seconds (default 100)")
     p.add_argument("--transient", type=float, default=20.0, metavar="S",
@@ -438,6 +478,7 @@ def _resolve(args):
     from .compare import _seeds, plant_models
 
     avail = plant_models()
+    avail["native"] = avail.get("packet")          # the packet plant's network with ns-3's own AQM
     models = _names(args.models, MODELS, "models") if args.models else [m for m in MODELS if avail.get(m) is None]
     for m in models:
         if avail.get(m) is not None:

@@ -59,11 +59,63 @@ def test_pie_drops_above_its_ecn_threshold():
 def test_short_validation_with_the_packet_plant(tmp_path, capsys):
     if not packet_ns3.install_in_ci():
         pytest.skip(packet_ns3.SKIP_REASON)
-    assert main(_argv(tmp_path, "packet,fluid,flows", laws="pid")) == 0
+    assert main(_argv(tmp_path, "packet,native,fluid,flows", laws="pid,pie")) == 0
     out = capsys.readouterr().out
-    assert "fluid vs packet" in out and "per-flow vs packet" in out
+    assert "fluid vs packet" in out and "per-flow vs packet" in out and "packet vs ns-3 native" in out
     res_doc = (tmp_path / "docs" / "validation.md").read_text()
     assert "## The targets" in res_doc and "ns3" in res_doc
+    assert "- **packet** within 10 % of ns-3 native on mean queue, queue std, signal rate under pie" in res_doc
+    # ns-3 has no PID: no native cells for it (its column stays empty)
+    lines = res_doc.splitlines()
+    header = next(line for line in lines if line.startswith("| case | law | metric |")).split(" | ")
+    row = next(line for line in lines if line.startswith("| n40 (40, 250, 0.3, 100) | pid | mean")).split(" | ")
+    assert row[header.index("ns-3 native")] == "-" and row[header.index("packet")] != "-"
+
+
+def test_red_wait_spaces_the_marks_as_ns3_does():
+    """``red_wait`` is RED with red.spacing = wait: the per-flow router then marks about 2 p_b / 3
+    per packet instead of count's 2 p_b, so the same RED holds a longer queue."""
+    assert validate.LAWS["red_wait"] == ("red", {"red.spacing": "wait"})
+    res = validate.validate(["n40"], ["red", "red_wait"], ["flows"], [1], duration=30.0, transient=10.0,
+                            out=_cache_dir(), fresh=True)
+    count, wait = (res.mean("n40", law, "flows", "q_mean") for law in ("red", "red_wait"))
+    assert wait > count + 10.0, (count, wait)
+
+
+def _cache_dir():
+    import tempfile
+
+    return tempfile.mkdtemp(prefix="aqm_validate_test.")
+
+
+def test_pie_on_the_packet_plant_is_ns3s_pie():
+    """Issue 18: the project's PIE on the packet plant, configured as ns-3's PieQueueDisc is
+    by default (its sojourn-time delay estimate, target q0/C, T_UPDATE 15 ms, ECN below 0.1,
+    ns-3's TCP with its 1 s minimum RTO), against ns-3's own PieQueueDisc on the same network:
+    mean queue, queue std and signals per packet within 10 %.  With q/C for the delay (the
+    project's PIE before) the queue std was 60 % lower than ns-3's."""
+    if not packet_ns3.install_in_ci():
+        pytest.skip(packet_ns3.SKIP_REASON)
+    from aqm_bringup.compare import design_cell
+
+    v = validate.case_values("n40", 50.0)
+    d = design_cell({"entry": "pie", "tuner": v["aqm_tuner"], "controller": v["aqm_pid_controller"],
+                     "plant": v["aqm_plant"], "options": {}})
+
+    def metrics(native, **controller):
+        spec = {"values": {"aqm_plant": {**v["aqm_plant"], **validate.law_plant_values("pie"),
+                                         "model": "packet", "seed": 2},
+                           "aqm_pid_controller": {**v["aqm_pid_controller"], **d["values"], **controller},
+                           "aqm_tuner": v["aqm_tuner"]},
+                "q_ref": 100.0, "transient_end": 20.0, "native": native}
+        return validate.validate_cell(spec)["metrics"]
+
+    ns3, ours = metrics(True), metrics(False)
+    assert ours["q_std"] > 30.0                          # PIE's limit cycle, as ns-3's
+    for key in ("q_mean", "q_std", "signal_rate"):
+        assert ours[key] == pytest.approx(ns3[key], rel=0.10), key
+    before = metrics(False, **{"pie.qdelay_estimator": "capacity"})
+    assert before["q_std"] < 0.6 * ns3["q_std"]
 
 
 @pytest.mark.parametrize("flags, message", [
