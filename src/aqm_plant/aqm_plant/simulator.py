@@ -42,6 +42,11 @@ TELEMETRY_KEYS = ("t", "q", "W", "R", "p", "p_applied", "throughput", "utilisati
 MARKING_CODES = (0.0, 1.0, 2.0, 3.0, 4.0)
 
 
+def _left(m, arrived: float, drops: float, q: float) -> float:
+    """Packets that left the model's queue since it had (arrived, drops, q)."""
+    return (m.arrived - arrived) - (m.drops - drops) - (m.q - q)
+
+
 class PlantSimulator:
     """The sampled plant.
 
@@ -204,21 +209,18 @@ class PlantSimulator:
                 m.set_network(**self._next[1])
                 self._fetch_event()
                 if m.C != C_before and link is None:
-                    a, d, qq = mark if mark is not None else (arrived, drops, q)
-                    busy += ((m.arrived - a) - (m.drops - d) - (m.q - qq)) / C_before
+                    busy += _left(m, *(mark or (arrived, drops, q))) / C_before
                     mark = (m.arrived, m.drops, m.q)
         T = self._period_s
         if link is not None:         # the busy time in whole ns: at most the period, exactly
             served, busy_ns = m.link_use()
             self._period = ((served - link[0]) / T, (busy_ns - link[1]) / self.sample_period_ns)
         else:
-            throughput = ((m.arrived - arrived) - (m.drops - drops) - (m.q - q)) / T
+            throughput = _left(m, arrived, drops, q) / T
             if mark is None:          # one C over the whole period
                 self._period = (throughput, throughput / m.C)
             else:
-                a, d, qq = mark
-                busy += ((m.arrived - a) - (m.drops - d) - (m.q - qq)) / m.C
-                self._period = (throughput, busy / T)
+                self._period = (throughput, (busy + _left(m, *mark) / m.C) / T)
 
     # -- outputs ---------------------------------------------------------------------
     def sample(self) -> dict[str, float]:

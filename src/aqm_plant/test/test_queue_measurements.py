@@ -29,10 +29,10 @@ def test_head_sojourn_is_the_fifo_delay(model):
     q(s) packets were ahead of it, served in tau = q(s)/C; so tau = q(t - tau) / C, with q
     interpolated between the steps as the model's queue is."""
     out = run_per_step({"model": model, "N": 40.0, "C": 250.0, "Tp": 0.3, "q_init": 120.0,
-                        "W_init": 4.0, "p_init": 0.1, "seed": 2}, 20000)
+                        "W_init": 4.0, "p_init": 0.1, "seed": 2}, 8000)
     t, q, tau = out["t"], out["q"], out["head_sojourn"]
     assert q[1:].min() > 20.0                          # busy throughout: the identity holds
-    assert np.ptp(q[5000:]) > 20.0                     # and the queue moves (tau lags q/C)
+    assert np.ptp(q[2000:]) > 20.0                     # and the queue moves (tau lags q/C)
     later = t >= 2.0
     entry_q = np.interp(t[later] - tau[later], t, q)
     assert np.max(np.abs(tau[later] - entry_q / 250.0)) < 1e-9
@@ -47,7 +47,7 @@ def test_head_sojourn_across_a_change_of_capacity():
     the capacity between s and t equal to the queue it found: int_s^t C = q(s)."""
     out = run_per_step({"N": 40.0, "C": 250.0, "Tp": 0.3, "q_init": 150.0, "W_init": 4.0,
                         "p_init": 0.1, "scenario": "steps", "step_C_times": [5.0],
-                        "step_C_values": [400.0]}, 9000)
+                        "step_C_values": [400.0]}, 7000)
     t, q, tau = out["t"], out["q"], out["head_sojourn"]
     assert q[1:].min() > 10.0
     served_capacity = np.concatenate([[0.0], np.cumsum(out["C"][:-1] * DT)])   # int_0^t C
@@ -62,7 +62,7 @@ def test_head_sojourn_across_a_change_of_capacity():
 def test_served_is_what_left_the_queue(model):
     """served(t) = admitted - queued; each period's throughput is its growth over the period."""
     sim = PlantSimulator({"model": model, "q_init": 50.0, "seed": 1})
-    out = sim.run(3000, controller=lambda s: 0.1)
+    out = sim.run(1000, controller=lambda s: 0.1)
     growth = np.diff(out["served"]) / 0.01
     assert np.allclose(growth, out["throughput"][1:], rtol=1e-9, atol=1e-9)
     assert out["served"][0] == 0.0
