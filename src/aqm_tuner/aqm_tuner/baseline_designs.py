@@ -36,7 +36,11 @@ PIE (RFC 8033)
 
         p(t) = (beta / (s C)) q(t) + (alpha / (s T_UPDATE C)) int (q - C tau_ref) dt,
 
-    i.e. Kp = beta / (s(p0) C), Ki = alpha / (s(p0) T_UPDATE C).  *Default*: the
+    i.e. Kp = beta / (s(p0) C), Ki = alpha / (s(p0) T_UPDATE C).  This is PIE with
+    its ``capacity`` delay estimate; with the default ``sojourn`` estimate (the plant's
+    sojourn time, as ns-3's PieQueueDisc and Linux's sch_pie run it) tau(t) =
+    q(t - tau)/C, which adds a delay of about q0/C to the loop that the equivalent PI
+    leaves out (docs/controller.md).  *Default*: the
     RFC's alpha = 0.125, beta = 1.25 (its auto-scaling on), tau_ref = q0/C.
     *Tuned*: alpha, beta such that this equivalent PI is a given PI designed for
     the network (the compare uses Hollot's rule with the published design's
