@@ -186,7 +186,7 @@ def simulate(config: StackConfig, *, tune: bool = True,
             law.set_params(controller_values(new, tuner))
             designs.append((ns_to_sec(t_ns), new))
         sample = sim.sample()
-        p = law.update(ns_to_sec(t_ns), sample["q"], sample["head_sojourn"], sample["served"])
+        p = law.update(ns_to_sec(t_ns), sample["q"], sample.get("head_sojourn"), sample.get("served"))
         sim.set_mark_probability(p, law.marking)
         rows.append(sample_row(t_ns, sample, p, law.state()))
         sim.advance()

@@ -117,7 +117,7 @@ def plant_loop(plant: Mapping[str, Any], controller: Mapping[str, Any]) -> dict[
     answers: list[float] = []
 
     def answer(sample) -> tuple[float, float]:
-        p = law.update(sample["t"], sample["q"], sample["head_sojourn"], sample["served"])
+        p = law.update(sample["t"], sample["q"], sample.get("head_sojourn"), sample.get("served"))
         answers.append(p)
         return p, law.marking
 

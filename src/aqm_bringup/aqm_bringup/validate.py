@@ -6,8 +6,8 @@ PIE set for the case as ``aqm compare`` sets them, RED also with ns-3's ``wait``
 spacing of its marks, the tuner's certified optimum designed for the case) x plant
 models (``packet`` where ns-3 is installed, ``fluid``, ``flows``, and ``native``:
 the packet plant's network with ns-3's own queue disc for the law instead of the
-controller, :mod:`aqm_bringup.native`, for RED and PIE) x seeds.  The design cells are ``aqm compare``'s
-(:func:`aqm_bringup.compare.design_cell`); the loop cell :func:`validate_cell` runs
+controller, :mod:`aqm_bringup.native`, for RED and PIE) x seeds.  The design cells are
+``aqm compare``'s (:func:`aqm_bringup.compare.design_cell`); the loop cell :func:`validate_cell` runs
 the in-process closed loop (:func:`aqm_bringup.loop_cells.plant_loop`) and
 summarises the run after the transient (t >= ``transient`` s): mean queue, queue
 standard deviation, congestion-signal rate (marks + drops per arriving packet,

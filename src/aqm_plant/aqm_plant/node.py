@@ -19,6 +19,7 @@ protocol: ``docs/plant.md``.
 
 from __future__ import annotations
 
+import math
 import time
 
 from geometry_msgs.msg import PointStamped
@@ -116,8 +117,9 @@ class PlantNode(Node):
         self._telemetry.publish(t_ns, sample)
         self._q_msg.header.stamp = stamp
         self._q_msg.point.x = sample["q"]
-        self._q_msg.point.y = sample["head_sojourn"]   # what PIE's default estimator needs
-        self._q_msg.point.z = sample["served"]
+        # what PIE's estimators need (docs/interfaces.md); NaN from a model that has none
+        self._q_msg.point.y = sample.get("head_sojourn", math.nan)
+        self._q_msg.point.z = sample.get("served", math.nan)
         self._q_pub.publish(self._q_msg)
         # after the sample: what the controller answers does not depend on its clock
         self._clock_msg.clock = stamp
