@@ -168,7 +168,6 @@ class PacketModel:
             cfg.native_disc = str(disc)
             cfg.native_names = cppyy.gbl.std.vector["std::string"]([str(k) for k in attributes])
             cfg.native_values = cppyy.gbl.std.vector["std::string"]([_attribute_text(v) for v in attributes.values()])
-        self.native = None if native is None else str(native[0])
         self._initial_window = float(cfg.initial_cwnd)
         self._plant = lib.Plant()
         self._plant.Build(cfg)
