@@ -5,13 +5,15 @@ A thin adapter around :func:`aqm_pid_controller.registry.make_law` and
 docs/interfaces.md, details: docs/controller.md):
 
 - subscribes ``queue_length`` (geometry_msgs/PointStamped, ``point.x`` = q
-  [packets], ``header.stamp`` = sample time) with the publisher's GID in the
+  [packets], ``point.y`` = the sojourn time of the packet that left the queue
+  last [s], ``point.z`` = the packets the link has served [packets],
+  ``header.stamp`` = sample time) with the publisher's GID in the
   message info (:mod:`aqm_common.publisher_gid`), locks onto one publisher's
   stream (:mod:`aqm_pid_controller.streams`: another publisher's samples are
   counted and not answered) and answers every sample of that stream, valid
   or not, with one ``mark_probability`` (PointStamped, ``point.x`` = p,
   ``point.y`` = the law's marking code, ``header.stamp`` = the sample's stamp,
-  a zero stamp included), computed as ``law.update(ns_to_sec(stamp_ns), q)``,
+  a zero stamp included), computed as ``law.update(ns_to_sec(stamp_ns), q, y, z)``,
   exactly as ``aqm simulate`` does; the answer is published before any
   bookkeeping;
 - a zero stamp is t = 0, the first sample of a run (a plant's sample 0); a
@@ -109,8 +111,9 @@ class ControllerNode(Node):
             self._zero_base_ns = None
         sup = self.sup
         failsafe = sup.failsafe
-        p = sup.answer(t, msg.point.x, info.get("publication_sequence_number"),
-                       info.get("publisher_gid"), received)
+        point = msg.point
+        p = sup.answer(t, point.x, info.get("publication_sequence_number"),
+                       info.get("publisher_gid"), received, point.y, point.z)
         if p is None:     # another publisher's sample: counted, not answered
             self._warn_foreign(info.get("publisher_gid"), received)
             return

@@ -32,7 +32,8 @@ ROS wrapper rather than in the PID:
 
 One sample in the node::
 
-    p = sup.answer(t, q, sequence=seq, publisher=gid, now=received)  # the decision
+    p = sup.answer(t, q, sequence=seq, publisher=gid, now=received,
+                   sojourn=y, served=z)      # the decision
     if p is None: return                   # another publisher's sample: no answer
     ...publish p...
     sup.answered(arrival, received)        # bookkeeping after the answer is out
@@ -146,14 +147,17 @@ class LawSupervisor:
 
     # ----------------------------------------------------------------- one sample
     def answer(self, t: float, q: float, sequence: int | None = None, publisher: Any = None,
-               now: float = 0.0) -> float | None:
+               now: float = 0.0, sojourn: float | None = None,
+               served: float | None = None) -> float | None:
         """The answer to the queue sample q [packets] stamped t [s]: p in [p_min, p_max], or None.
 
         ``publisher``: the sample's publisher (its GID; None when unknown),
         ``now`` [wall s, monotonic]: its arrival, ``sequence``: the
         publication sequence number of its message (None or
-        :data:`SEQUENCE_UNSUPPORTED` when the middleware gives none).  The
-        :class:`~aqm_pid_controller.streams.StreamLock` judges it first: None
+        :data:`SEQUENCE_UNSUPPORTED` when the middleware gives none).
+        ``sojourn`` [s] and ``served`` [packets]: the plant's measurements with the
+        sample (``queue_length`` ``point.y`` and ``point.z``), for :meth:`Law.update`.
+        The :class:`~aqm_pid_controller.streams.StreamLock` judges it first: None
         for another publisher's sample (it is not to be answered); the held p
         for a discontinuity of the locked stream that has not yet persisted;
         otherwise the law's answer.  An invalid sample is answered with the
@@ -170,7 +174,7 @@ class LawSupervisor:
         first = self._takeover_open and law.samples == 0
         if first and self._offered is not None:
             law.take_over(self._offered)
-        p = law.update(t, q)
+        p = law.update(t, q, sojourn, served)
         self._valid = law.kind != "invalid"
         if self._valid:
             if first:

@@ -154,6 +154,7 @@ class LinuxModel:
         self._marking = 0
         self._p = float(p_init)
         self._spread = float(start_spread)
+        self._mtu = int(mtu)
         self._rng = rng if rng is not None else np.random.default_rng(seed)
         try:
             self.net = Network(buffer=int(self.buffer), mtu=int(mtu), C=self._C, Tp=self._Tp, seed=int(seed),
@@ -337,6 +338,20 @@ class LinuxModel:
         if arrivals <= 0:
             return self._sample().p
         return (self._delta("marks") + self._delta("early_drops") + self._delta("overflow_drops")) / arrivals
+
+    def served(self) -> float:
+        """Packets the bottleneck has transmitted so far, in full packets (bytes over the MTU)."""
+        return float(self._sample().departed_bytes) / self._mtu
+
+    def head_sojourn(self) -> float:
+        """The queue delay PIE's default estimator reads [s]: the mean sojourn time (arrival
+        to the start of transmission) of the packets that left the queue in the last sample
+        period (the data plane reports the sum; over 10 ms it differs from the last packet's
+        by at most that period's change of the delay), 0 with an empty queue."""
+        if self._sample().q <= 0:
+            return 0.0
+        departures = self._delta("departures")
+        return self._delta("sojourn_ns") * 1e-9 / departures if departures > 0 else 0.0
 
     def observe(self) -> tuple[float, float, float, float, float, float]:
         s = self._sample()

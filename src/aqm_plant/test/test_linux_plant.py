@@ -88,7 +88,7 @@ def test_every_sample_of_the_run_on_its_stamp(run):
     assert np.array_equal(cols["t"], np.round(np.arange(n) * 0.01, 9))
     assert cols["samples_lost"][-1] == 0
     for key in ("tick_lateness", "read_lateness", "service_lateness", "service_lateness_max", "sojourn",
-                "utilisation", "W", "R", "q_mean"):
+                "utilisation", "W", "R", "q_mean", "head_sojourn", "served"):
         assert np.all(np.isfinite(cols[key])) and np.all(cols[key] >= 0), key
 
 
@@ -102,6 +102,21 @@ def test_the_link_serves_at_C_while_backlogged(run):
         served = np.diff(cols["departures"])[busy].sum() + np.diff(cols["lost_slots"])[busy].sum()
         assert served / (busy.sum() * 0.01) == pytest.approx(C, rel=0.02)
         assert np.mean(cols["utilisation"][1:][busy]) == pytest.approx(1.0, abs=0.02)
+
+
+def test_what_pie_reads_head_sojourn_and_served(run):
+    """The keys every model publishes for PIE's estimators (queue_length point.y, point.z):
+    served counts full packets of the MTU (here every data packet is one), and the queue
+    delay of a backlogged FIFO served at C is about q/C."""
+    cols, *_ = run
+    assert np.all(np.diff(cols["served"]) >= 0)
+    assert cols["served"][-1] == pytest.approx(cols["departures"][-1], rel=0.02)
+    q, t = cols["q"], cols["t"]
+    steady = (q > 20) & _phase(cols, 9.0, 16.0)
+    assert steady.sum() > 100
+    ratio = cols["head_sojourn"][steady] / (q[steady] / C2)
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.15)
+    assert np.all(cols["head_sojourn"][q == 0] == 0)
 
 
 def test_marks_only_with_p_and_only_on_ect_packets(run):
