@@ -29,8 +29,10 @@ __all__ = ["SPECS", "LAWS", "ANTI_WINDUP", "RED_SPACING", "check", "GAIN_LIMIT",
 
 #: the control laws selectable with ``law``
 LAWS = ("pid", "pi_hollot", "pie", "red")
-#: anti-windup strategies (names as in ros2_control's control_toolbox)
-ANTI_WINDUP = ("back_calculation", "conditional_integration", "none")
+#: anti-windup strategies (the first three as in ros2_control's control_toolbox; the *_pi
+#: ones judge the saturation of the output without its derivative term: docs/controller.md)
+ANTI_WINDUP = ("back_calculation", "conditional_integration", "none", "back_calculation_pi",
+               "conditional_integration_pi")
 #: how a router that marks packet by packet spaces RED's marks (docs/controller.md)
 RED_SPACING = ("count", "wait", "none")
 
@@ -69,7 +71,8 @@ SPECS = [
     ParamSpec("p_min", 0.0, "lower output limit of p (every law)", min=0.0, max=1.0),
     ParamSpec("p_max", 1.0, "upper output limit of p (every law)", min=0.0, max=1.0),
     ParamSpec("anti_windup", "back_calculation", "anti-windup strategy of the PID's integral "
-              "term", choices=ANTI_WINDUP),
+              "term; the *_pi strategies judge the saturation of the output without the "
+              "derivative term (the noise's way in)", choices=ANTI_WINDUP),
     ParamSpec("tracking_tc", 0.0, "tracking time constant Tt of back_calculation (0: "
               "sqrt(kd/ki) if kd > 0, else kp/ki, as control_toolbox, at most 3600 s)", unit="s",
               **_TIME),

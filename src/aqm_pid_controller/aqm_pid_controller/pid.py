@@ -42,6 +42,13 @@ Limits and anti-windup (the integral's increment ``Ki T_k e_k`` is called
                              stored term is pulled back by the excess, so that
                              after Tt (or at once, when T_k >= Tt) v tracks the
                              limit; p of this sample is clamp(v)
+    conditional_integration_pi, back_calculation_pi
+                             the same rules judged on the PI part
+                             w = p_ff + u_P + u_I~ = v - u_D instead of v (w for v,
+                             clamp(w) for p in the rule and the excess): the
+                             saturation the integral (with the proportional term)
+                             causes, not the one the derivative's noise causes; p of
+                             this sample is clamp(v) as always
 
 ``Tt = tracking_tc``, or when 0, sqrt(Kd/Ki) (Kd > 0) else Kp/Ki (Kp > 0), else
 0 (i.e. T_k/Tt = inf, capped at 1), as control_toolbox's default.  The state
@@ -99,6 +106,10 @@ __all__ = ["PID", "default_tracking_tc", "RATE_LIMIT"]
 
 #: bound of the filtered rate d [packets/s] (2 q_max per nanosecond for the largest q_max)
 RATE_LIMIT = 2e21
+
+_CONDITIONAL = ("conditional_integration", "conditional_integration_pi")
+_BACK_CALCULATION = ("back_calculation", "back_calculation_pi")
+_PI_PART = ("conditional_integration_pi", "back_calculation_pi")
 
 
 def default_tracking_tc(kp: float, ki: float, kd: float) -> float:
@@ -166,17 +177,21 @@ class PID(Law):
         v = self.p_ff + u_p + u_i + u_d
         p = self.clip(v)
         u_i_next = u_i
-        if v != p:
-            aw = self.anti_windup
-            if aw == "conditional_integration":
-                if (v > p and inc > 0.0) or (v < p and inc < 0.0):
+        aw = self.anti_windup
+        # the output whose saturation the strategy judges: all of it, or (the *_pi
+        # strategies) its PI part, without the derivative term that carries the noise
+        w = v - u_d if aw in _PI_PART else v
+        wc = self.clip(w)
+        if w != wc:
+            if aw in _CONDITIONAL:
+                if (w > wc and inc > 0.0) or (w < wc and inc < 0.0):
                     u_i = u_i_next = self._i_lim(u_i_prev)
                     v = self.p_ff + u_p + u_i + u_d
                     p = self.clip(v)
-            elif aw == "back_calculation" and dt is not None:
+            elif aw in _BACK_CALCULATION and dt is not None:
                 tt = self.tracking_tc
                 gain = 1.0 if tt <= dt else dt / tt
-                u_i_next = self._i_lim(u_i + gain * (p - v))
+                u_i_next = self._i_lim(u_i + gain * (wc - w))
         self.saturated = 1.0 if v > self.p_max else (-1.0 if v < self.p_min else 0.0)
         self.windup = u_i_next - (u_i_prev + inc)
         self.u_i = u_i_next

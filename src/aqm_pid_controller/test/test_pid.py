@@ -154,6 +154,62 @@ def test_anti_windup_back_calculation_tracks_the_limit():
     assert s["windup"] == pytest.approx(0.00078125, rel=1e-9) and s["saturated"] == -1.0
 
 
+def _noisy_derivative(strategy):
+    """The derivative alone saturates p: Kp = 0, Ki = 0.5, Kd = 0.02 s/packet, no filter,
+    p_ff = 0.1, T = 0.1 s, Tt = 0.2 s (T/Tt = 0.5), q alternating 10, 8, 10, 8, ... around
+    q_ref = 10: e = 0, -2, ...; the increment Ki T e = 0, -0.1, ...; the derivative
+    Kd (q_k - q_k-1)/T = -0.4, +0.4, ..."""
+    law = make_law(dict(kp=0.0, ki=0.5, kd=0.02, derivative_filter_tc=0.0, q_ref=10.0, p_ff=0.1,
+                        tracking_tc=0.2, anti_windup=strategy))
+    ps = [law.update(0.1 * k, 8.0 if k % 2 else 10.0) for k in range(6)]
+    return law, ps
+
+
+@pytest.mark.parametrize("strategy, ps, integral", [
+    # v = p_ff + u~ + u_D; back-calculation adds 0.5 (p - v) whenever v < 0, i.e. after each
+    # derivative swing down: u = -0.1 + 0.2 = 0.1; 0.1 - 0.1 + 0.15 = 0.15; 0.15 - 0.1 + 0.125
+    # = 0.175: the integral *rises* while the mean error is -1 (integral action lost)
+    ("back_calculation", [0.1, 0.0, 0.6, 0.0, 0.65, 0.0], 0.175),
+    # judged on the PI part w = p_ff + u~: k1 w = 0 (inside), u = -0.1; k3 w = -0.1 ->
+    # u = -0.2 + 0.05 = -0.15; k4 w = -0.05 -> u = -0.15 + 0.025 = -0.125 (p used -0.15:
+    # 0.1 - 0.15 + 0.4 = 0.35); k5 w = -0.125 -> u = -0.225 + 0.0625 = -0.1625
+    ("back_calculation_pi", [0.1, 0.0, 0.4, 0.0, 0.35, 0.0], -0.1625),
+    # conditional integration freezes every increment, since each comes with v < 0
+    ("conditional_integration", [0.1, 0.0, 0.5, 0.0, 0.5, 0.0], 0.0),
+    # judged on w: k1 integrates (w = 0), k3 and k5 freeze (w = -0.1 < 0 with inc < 0)
+    ("conditional_integration_pi", [0.1, 0.0, 0.4, 0.0, 0.4, 0.0], -0.1),
+])
+def test_anti_windup_judged_on_the_pi_part_keeps_integral_action(strategy, ps, integral):
+    law, got = _noisy_derivative(strategy)
+    assert got == pytest.approx(ps, rel=1e-9, abs=1e-12)
+    assert law.state()["integral"] == pytest.approx(integral, rel=1e-9, abs=1e-12)
+
+
+def test_anti_windup_pi_strategies_still_stop_windup_at_start_up():
+    """An empty queue with a constant sample: no derivative, so the *_pi strategies act as
+    their plain counterparts (the integral does not wind down below the lower limit)."""
+    # back-calculation: u~ = u - 0.01 (Ki T e), v = -0.1 + u~ (Kp e = -0.1), u <- u~ - g v with
+    # g = T/Tt = 0.01/sqrt(0.2): the fixed point u* = 0.1 - 0.01 (1 - g)/g = -0.3372 (v at
+    # Tt Ki e below the limit, bounded), reached to (1 - g)^299 = 1e-3 after 300 samples;
+    # conditional integration freezes the integral at 0
+    g = 0.01 / math.sqrt(0.2)
+    for pi, plain, want in (("back_calculation_pi", "back_calculation", 0.1 - 0.01 * (1 - g) / g),
+                            ("conditional_integration_pi", "conditional_integration", 0.0)):
+        a = make_law(dict(kp=0.001, kd=0.002, ki=0.01, q_ref=100.0, anti_windup=pi))
+        b = make_law(dict(kp=0.001, kd=0.002, ki=0.01, q_ref=100.0, anti_windup=plain))
+        for k in range(300):
+            assert a.update(0.01 * k, 0.0) == b.update(0.01 * k, 0.0) == 0.0
+        assert a.state()["integral"] == b.state()["integral"]
+        assert a.state()["integral"] == pytest.approx(want, abs=1e-3)
+
+
+def test_anti_windup_pi_strategies_equal_the_plain_ones_without_derivative():
+    for pi, plain in (("back_calculation_pi", "back_calculation"),
+                      ("conditional_integration_pi", "conditional_integration")):
+        (la, pa), (lb, pb) = _saturating(pi, tracking_tc=0.2), _saturating(plain, tracking_tc=0.2)
+        assert pa == pb and la.state() == lb.state()
+
+
 def test_integral_limits_are_separate_from_the_output_limits():
     law = make_law(dict(kp=0.0, kd=0.0, ki=1.0, q_ref=10.0, i_max=0.25, anti_windup="none"))
     ps = [law.update(0.1 * k, 11.0) for k in range(6)]
