@@ -16,14 +16,22 @@ The term ``R0 s exp(-R0 s)`` comes from the queue dependence of the round-trip
 time R(t) = q(t)/C + Tp; the linearisation is derived in docs/tuning.md.
 
 The loop the tuner designs for adds to P the delay ``tau = sample_period/2 +
-latency`` (zero-order hold plus measured or configured latency) and uses the
-frequency response of the PID as implemented (:mod:`aqm_pid_controller.discretisation`)::
+latency + extra_delay`` (zero-order hold, measured or configured latency, and a
+calibrated extra delay) and uses the frequency response of the PID as implemented
+(:mod:`aqm_pid_controller.discretisation`)::
 
-    L(jw) = P(jw) exp(-j w tau) (Kp + Ki I(w) + Kd Dd(w)).
+    L(jw) = kappa P(jw) exp(-j w tau) (Kp + Ki I(w) + Kd Dd(w)),
+
+``kappa = gain_factor`` the calibration's static gain correction K_real / K_fluid
+(1 for the fluid model).  :class:`LoopModel` is this whole plant description, one
+frozen object (:func:`loop_model` validates and builds it; :meth:`LoopModel.fluid`
+is the same loop on the uncalibrated fluid plant).
 
 In the normalised coordinates of the parameter-space method,
-``r0 = K Ki, r1 = K Kp, r2 = K Kd + R0``, the loop is
-``L = Lhat(w) (r1 + r0 I(w) + (r2 - R0) Dd(w))`` with ``Lhat = P exp(-j w tau) / K``.
+``r0 = K' Ki, r1 = K' Kp, r2 = K' Kd + R0`` with ``K' = kappa K`` (:attr:`LoopModel.K`),
+the loop is ``L = Lhat(w) (r1 + r0 I(w) + (r2 - R0) Dd(w))`` with
+``Lhat = kappa P exp(-j w tau) / K'``: the gain factor only rescales the gains, the
+stable set and the cost in r are those of the fluid plant with the same loop delay.
 
 Everything here is pure numpy; frequencies ``omega`` are in rad/s.
 """
@@ -31,7 +39,7 @@ Everything here is pure numpy; frequencies ``omega`` are in rad/s.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -170,11 +178,16 @@ class DesignDomain:
     latency_max : float
         Extra loop latency [s].
     delay_ratio_max : float
-        Largest loop delay tau = T/2 + latency relative to R0.
+        Largest loop delay tau = T/2 + latency + extra_delay relative to R0.
     sample_period_min : float
         Shortest sample period [s] of a digital loop (0 is the continuous PID).
     derivative_filter_max : float
         Longest derivative filter time constant [s].
+    gain_factor_min, gain_factor_max : float
+        Range of the calibrated static gain factor kappa = K_real / K_fluid.
+    extra_delay_max : float
+        Longest calibrated extra loop delay [s] (the total loop delay is bounded
+        by ``delay_ratio_max`` as well).
     weight_coefficient_max : float
         Largest |coefficient| of a weight polynomial.
     corner_min, corner_max : float
@@ -188,6 +201,9 @@ class DesignDomain:
     delay_ratio_max: float = 20.0
     sample_period_min: float = 1e-4
     derivative_filter_max: float = 10.0
+    gain_factor_min: float = 0.1
+    gain_factor_max: float = 10.0
+    extra_delay_max: float = 10.0
     weight_coefficient_max: float = 1e6
     corner_min: float = 1e-4
     corner_max: float = 1e4
@@ -293,25 +309,84 @@ def r_from_gains(kp: float, ki: float, kd: float, op: OperatingPoint) -> tuple[f
 
 @dataclass(frozen=True)
 class LoopModel:
-    """The linearised plant, the loop delay and the implemented PID: all the tuner needs.
+    """The plant description: the linearised plant, its calibration, the loop delay and the
+    implemented PID (everything the design, the certificate and the tuner node need).
 
-    Immutable; methods are pure functions of ``omega`` (scalar or array, rad/s).
+    Build it with :func:`loop_model` (which validates every value); immutable;
+    methods are pure functions of ``omega`` (scalar or array, rad/s).
+
+    Attributes
+    ----------
+    op : OperatingPoint
+        The network (N, C, Tp, q0) and its fluid equilibrium (R0, W0, p0, K).
+    coefficients : {"derived", "paper"}
+        The coefficient convention of D(s).
+    b, a : float
+        The s^2 and s coefficients of D(s) [s^2, s].
+    sample_period : float
+        Controller sample period T [s] (0: the continuous PID).
+    latency : float
+        Configured extra loop latency [s].
+    derivative_filter_tc : float
+        Derivative filter time constant Tf [s].
+    gain_factor : float
+        Calibration: the static gain factor kappa = K_real / K_fluid multiplying
+        the plant's gain (1: the fluid model).
+    extra_delay : float
+        Calibration: an effective delay [s] added to the loop delay (0: the fluid model).
     """
 
     op: OperatingPoint
     coefficients: str
-    #: s^2 and s coefficients of D(s) [s^2, s]
     b: float
     a: float
     sample_period: float = 0.0
     latency: float = 0.0
     derivative_filter_tc: float = 0.0
+    gain_factor: float = 1.0
+    extra_delay: float = 0.0
 
     # -- structure -------------------------------------------------------------
     @property
     def tau(self) -> float:
-        """Extra loop delay [s]: hold (half a sample period) plus latency."""
-        return hold_delay(self.sample_period) + self.latency
+        """Extra loop delay [s]: hold (half a sample period), latency and the calibrated
+        extra delay."""
+        return hold_delay(self.sample_period) + self.latency + self.extra_delay
+
+    @property
+    def K(self) -> float:
+        """The plant's static gain factor in force [packets]: gain_factor * N W0^3 / 2
+        (the normalised gains are r = K (Ki, Kp) and K Kd + R0 with this K)."""
+        return self.gain_factor * self.op.K
+
+    @property
+    def calibrated(self) -> bool:
+        """True when a gain factor or an extra delay corrects the fluid model."""
+        return self.gain_factor != 1.0 or self.extra_delay != 0.0
+
+    def fluid(self) -> "LoopModel":
+        """The same network and loop on the fluid model (gain factor 1, no extra delay)."""
+        return replace(self, gain_factor=1.0, extra_delay=0.0) if self.calibrated else self
+
+    def with_derivative_filter(self, derivative_filter_tc: float) -> "LoopModel":
+        """The same plant description with another derivative filter time constant Tf [s]
+        (validated: [0, DOMAIN.derivative_filter_max])."""
+        tf = _number("derivative_filter_tc", derivative_filter_tc,
+                     f"in [0, {DOMAIN.derivative_filter_max:g}] s",
+                     lambda x: 0 <= x <= DOMAIN.derivative_filter_max)
+        return replace(self, derivative_filter_tc=tf)
+
+    def gains(self, r) -> "Gains":
+        """The PID gains (Kp, Ki, Kd) of normalised gains ``r`` (NormalisedGains or
+        (r0, r1, r2)) on this plant: Kp = r1/K, Ki = r0/K, Kd = (r2 - R0)/K."""
+        r0, r1, r2 = (r.r0, r.r1, r.r2) if isinstance(r, NormalisedGains) else r
+        K = self.K
+        return Gains(float(r1 / K), float(r0 / K), float((r2 - self.op.R0) / K))
+
+    def normalised(self, kp: float, ki: float, kd: float) -> "NormalisedGains":
+        """The normalised gains of PID gains [1/packet, 1/(packet s), s/packet] on this plant."""
+        K = self.K
+        return NormalisedGains(float(K * ki), float(K * kp), float(K * kd + self.op.R0))
 
     @property
     def ideal(self) -> bool:
@@ -336,17 +411,17 @@ class LoopModel:
         return (2.0 - self.b * w * w) + 1j * self.a * w + 1j * R0 * w * np.exp(-1j * R0 * w)
 
     def plant(self, omega):
-        """P(jw) [packets per unit of marking probability]."""
+        """kappa P(jw) [packets per unit of marking probability] (calibrated when kappa != 1)."""
         w = np.asarray(omega, dtype=float)
-        return self.op.K * np.exp(-1j * self.op.R0 * w) / self.denominator(w)
+        return self.K * np.exp(-1j * self.op.R0 * w) / self.denominator(w)
 
     def inverse_loop_plant(self, omega):
-        """K / (P(jw) exp(-j w tau)) = D(jw) exp(j w (R0 + tau))."""
+        """K / (kappa P(jw) exp(-j w tau)) = D(jw) exp(j w (R0 + tau)) (K = :attr:`K`)."""
         w = np.asarray(omega, dtype=float)
         return self.denominator(w) * np.exp(1j * self.total_delay * w)
 
     def lhat(self, omega):
-        """P(jw) exp(-j w tau) / K: the loop per unit of normalised controller."""
+        """kappa P(jw) exp(-j w tau) / K: the loop per unit of normalised controller."""
         w = np.asarray(omega, dtype=float)
         return np.exp(-1j * self.total_delay * w) / self.denominator(w)
 
@@ -363,7 +438,7 @@ class LoopModel:
         return r1 + r0 * self.integral(omega) + (r2 - self.op.R0) * self.derivative(omega)
 
     def loop(self, omega, r0: float, r1: float, r2: float):
-        """L(jw) = P(jw) exp(-j w tau) C(jw)."""
+        """L(jw) = kappa P(jw) exp(-j w tau) C(jw)."""
         return self.lhat(omega) * self.controller(omega, r0, r1, r2)
 
     # -- time-domain form ---------------------------------------------------------
@@ -426,9 +501,25 @@ class LoopModel:
                                    A2=((h + half, np.array([1.0, 0.0, 0.0])),))
 
     def to_dict(self) -> dict:
-        """The loop: {sample_period, latency, derivative_filter_tc, tau} [s]."""
+        """The loop: {sample_period, latency, derivative_filter_tc, tau} [s] (tau includes
+        the calibrated extra delay)."""
         return {"sample_period": self.sample_period, "latency": self.latency,
                 "derivative_filter_tc": self.derivative_filter_tc, "tau": self.tau}
+
+    def calibration_dict(self) -> dict:
+        """The calibration: {gain_factor, extra_delay [s], K [packets] (the gain in force),
+        calibrated}."""
+        return {"gain_factor": self.gain_factor, "extra_delay": self.extra_delay,
+                "K": self.K, "calibrated": self.calibrated}
+
+    def description(self) -> dict:
+        """Every input of :func:`loop_model` (the plant description as plain values):
+        ``loop_model(**model.description())`` rebuilds this model."""
+        op = self.op
+        return {"N": op.N, "C": op.C, "Tp": op.Tp, "q0": op.q0,
+                "coefficients": self.coefficients, "sample_period": self.sample_period,
+                "latency": self.latency, "derivative_filter_tc": self.derivative_filter_tc,
+                "gain_factor": self.gain_factor, "extra_delay": self.extra_delay}
 
 
 @dataclass(frozen=True)
@@ -481,8 +572,10 @@ class CharacteristicParts:
 
 
 def loop_model(N, C, Tp, q0, *, coefficients: str = "derived", sample_period: float = 0.0,
-               latency: float = 0.0, derivative_filter_tc: float = 0.0) -> LoopModel:
-    """The :class:`LoopModel` for a network and a loop; validates every input.
+               latency: float = 0.0, derivative_filter_tc: float = 0.0,
+               gain_factor: float = 1.0, extra_delay: float = 0.0) -> LoopModel:
+    """The :class:`LoopModel` (the plant description) for a network, a loop and a
+    calibration; validates every input.
 
     Parameters
     ----------
@@ -498,6 +591,12 @@ def loop_model(N, C, Tp, q0, *, coefficients: str = "derived", sample_period: fl
         Extra loop delay [s], >= 0.
     derivative_filter_tc : float
         Derivative filter time constant Tf [s], >= 0.
+    gain_factor : float
+        Calibrated static gain factor kappa = K_real / K_fluid in
+        [DOMAIN.gain_factor_min, DOMAIN.gain_factor_max] (1: the fluid model).
+    extra_delay : float
+        Calibrated extra loop delay [s] in [0, DOMAIN.extra_delay_max] (0: the fluid
+        model); part of the loop delay tau, which the design domain bounds.
 
     Returns
     -------
@@ -520,6 +619,13 @@ def loop_model(N, C, Tp, q0, *, coefficients: str = "derived", sample_period: fl
     derivative_filter_tc = _number("derivative_filter_tc", derivative_filter_tc,
                                    f"in [0, {dom.derivative_filter_max:g}] s",
                                    lambda x: 0 <= x <= dom.derivative_filter_max)
+    gain_factor = _number("gain_factor", gain_factor,
+                          f"in [{dom.gain_factor_min:g}, {dom.gain_factor_max:g}] (K_real / "
+                          f"K_fluid; 1: the fluid model)",
+                          lambda x: dom.gain_factor_min <= x <= dom.gain_factor_max)
+    extra_delay = _number("extra_delay", extra_delay,
+                          f"in [0, {dom.extra_delay_max:g}] s (0: the fluid model)",
+                          lambda x: 0 <= x <= dom.extra_delay_max)
     if not dom.R0_min <= op.R0 <= dom.R0_max:
         raise ValueError(
             f"R0 = q0/C + Tp = {op.R0:.6g} s is out of range: must be in [{dom.R0_min:g}, "
@@ -534,11 +640,13 @@ def loop_model(N, C, Tp, q0, *, coefficients: str = "derived", sample_period: fl
     if sample_period > 0 and sample_period > op.R0:
         raise ValueError(f"sample_period = {sample_period!r} s is out of range: must be <= R0 = "
                          f"{op.R0:.6g} s (the loop must be sampled faster than its round trip)")
-    tau = hold_delay(sample_period) + latency
+    tau = hold_delay(sample_period) + latency + extra_delay
     if tau > dom.delay_ratio_max * op.R0:
+        name, value = ("extra_delay", extra_delay) if extra_delay > 0 else ("latency", latency)
+        terms = "latency + extra_delay" if extra_delay > 0 else "latency"
         raise ValueError(
-            f"latency = {latency!r} s is out of range: the loop delay tau = sample_period/2 + "
-            f"latency = {tau:.6g} s must be <= {dom.delay_ratio_max:g} R0 = "
+            f"{name} = {value!r} s is out of range: the loop delay tau = sample_period/2 + "
+            f"{terms} = {tau:.6g} s must be <= {dom.delay_ratio_max:g} R0 = "
             f"{dom.delay_ratio_max * op.R0:.6g} s, the design domain (docs/tuning.md, section 14)")
     if 0 < sample_period < dom.sample_period_min:
         raise ValueError(f"sample_period = {sample_period!r} s is out of range: must be 0 "
@@ -547,4 +655,5 @@ def loop_model(N, C, Tp, q0, *, coefficients: str = "derived", sample_period: fl
     b = op.W0 * op.R0 ** 2 if coefficients == "derived" else op.W0 * op.R0
     a = (op.W0 + 1.0) * op.R0
     return LoopModel(op=op, coefficients=coefficients, b=b, a=a, sample_period=sample_period,
-                     latency=latency, derivative_filter_tc=derivative_filter_tc)
+                     latency=latency, derivative_filter_tc=derivative_filter_tc,
+                     gain_factor=gain_factor, extra_delay=extra_delay)

@@ -490,9 +490,11 @@ def ideal_companion(model: LoopModel) -> LoopModel:
     Returns
     -------
     LoopModel
-        ``sample_period = 0``, no derivative filter, ``latency = model.tau``.
+        ``sample_period = 0``, no derivative filter, ``latency = model.tau`` (the
+        calibrated extra delay included; the gain factor kept).
     """
-    return replace(model, sample_period=0.0, derivative_filter_tc=0.0, latency=model.tau)
+    return replace(model, sample_period=0.0, derivative_filter_tc=0.0, latency=model.tau,
+                   extra_delay=0.0)
 
 
 def _solve_curve(model: LoopModel, r1: float, w: np.ndarray):

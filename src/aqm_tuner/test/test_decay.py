@@ -195,7 +195,7 @@ def test_tracked_decay_constraint_equals_the_collocated_one(kw, monkeypatch):
     optimum (two real roots on the line, a complex pair that splits into two real roots),
     its values and gradients equal those from the spectral collocation at every point, and
     it collocates only at the first."""
-    import aqm_tuner.design as design_module
+    import aqm_tuner.decay_design as design_module
     collocations = []
 
     def counted(*a, **k):
@@ -206,13 +206,13 @@ def test_tracked_decay_constraint_equals_the_collocated_one(kw, monkeypatch):
     m = loop_model(*NOMINAL, **kw)
     opt = np.array([1.466823106350519, 1.871061364223051, 0.8142202615816688])
     end = max_decay(m).r.as_array()
-    tracked = design_module._decay_constraints(m, 1.2)
+    tracked = design_module.decay_constraints(m, 1.2)
     for t in np.linspace(-0.3, 0.9, 25):            # (not to the quadruple root itself)
         x = opt + t * (end - opt)
         n = len(collocations)
         v, g = tracked(x)
         tracked_calls = len(collocations) - n
-        v0, g0 = design_module._decay_constraints(m, 1.2)(x)      # a fresh one collocates
+        v0, g0 = design_module.decay_constraints(m, 1.2)(x)      # a fresh one collocates
         assert tracked_calls == (1 if t == -0.3 else 0), t
         assert v.shape == v0.shape, (t, v, v0)
         # (two nearly equal real roots are determined only to about sqrt(rounding))
@@ -224,7 +224,7 @@ def test_pair_sum_gradient_is_smooth_through_the_collision():
     """The constraint on two real roots near the line is their mean; its gradient (a contour
     integral) equals central differences of the sum of the two roots, across gains where they
     are real on one side and a complex pair on the other."""
-    from aqm_tuner.design import _pair_sum_gradient
+    from aqm_tuner.decay_design import _pair_sum_gradient
     m = loop_model(*NOMINAL)
     x = np.array([1.466823106350519, 1.871061364223051, 0.8142202615816688])
 
