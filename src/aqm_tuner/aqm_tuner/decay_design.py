@@ -20,7 +20,7 @@ from .linear_model import LoopModel, loop_model
 from .roots import QuasiPolynomial, polish_roots, rightmost_roots
 from .stability import decide_unstable
 
-__all__ = ["DECAY_MARGIN", "NetworkDecay", "OtherNetwork", "check_decay", "decay_constraints",
+__all__ = ["DECAY_MARGIN", "POLISH_MARGIN", "NetworkDecay", "OtherNetwork", "check_decay", "decay_constraints",
            "decay_start_points", "joint_constraints", "other_networks", "unreachable_decay_reason"]
 
 
@@ -77,9 +77,13 @@ class NetworkDecay:
 
 #: the decay-constrained descent keeps the rightmost roots this far (relative) inside the line
 DECAY_MARGIN = 1e-4
+#: ... and in the final polish of the best start (issue 18, item 11: with the margin above the
+#: descent stopped at Psi 3.2345874 for sigma = 1.28334 where a feasible Psi 3.2345396 exists;
+#: at 1e-6 the certificate's root finder can miss the double real root on the line)
+POLISH_MARGIN = 1e-5
 
 
-def decay_constraints(model: LoopModel, sigma: float):
+def decay_constraints(model: LoopModel, sigma: float, margin: float = DECAY_MARGIN):
     """The decay constraint linearised for the descent: c(x) <= 0 with gradients.
 
     From a point with every root left of Re s = -sigma, a root can only reach the
@@ -105,7 +109,7 @@ def decay_constraints(model: LoopModel, sigma: float):
     """
     parts = model.characteristic_parts()
     band = 0.5 * max(sigma, 0.1)
-    target = sigma * (1.0 + DECAY_MARGIN)
+    target = sigma * (1.0 + margin)
     F0, A00, A10, A20 = (float(v.real[0]) for v in parts.evaluate(np.array([-target + 0j])))
     R0 = model.op.R0
     lin = np.array([A00, A10, A20])
@@ -216,7 +220,7 @@ class OtherNetwork:
         self.k = self.model.K / model.K
         self.R0, self.R0e = op.R0, self.model.op.R0
         self.sigma = sigma
-        self._cons = decay_constraints(self.model, sigma)
+        self._cons = {}
 
     def map(self, X):
         X = np.array(X, dtype=float)
@@ -237,8 +241,10 @@ class OtherNetwork:
             ok[ok] = shifted_counts(self.model, Y[ok], self.sigma) == 0
         return ok
 
-    def cons(self, x):
-        v, g = self._cons(self.map(x))
+    def cons(self, x, margin: float = DECAY_MARGIN):
+        if margin not in self._cons:
+            self._cons[margin] = decay_constraints(self.model, self.sigma, margin)
+        v, g = self._cons[margin](self.map(x))
         return v, self.k * np.asarray(g)             # chain rule: d map / d x = k I
 
     def certify(self, x) -> NetworkDecay:
@@ -293,17 +299,17 @@ def decay_start_points(plain_X: np.ndarray, md: MaxDecay, others=()) -> np.ndarr
     return X[X[:, 0] > 0]
 
 
-def joint_constraints(model: LoopModel, sigma: float, others=()):
+def joint_constraints(model: LoopModel, sigma: float, others=(), margin: float = DECAY_MARGIN):
     """The descent's linearised decay constraints on the design network and on each
     further network, stacked: ``cons(x) -> (values, gradients)`` (None for sigma = 0)."""
     if not sigma > 0:
         return None
-    own = decay_constraints(model, sigma)
+    own = decay_constraints(model, sigma, margin)
     if not others:
         return own
 
     def cons(x):
-        parts = [own(x)] + [o.cons(x) for o in others]
+        parts = [own(x)] + [o.cons(x, margin) for o in others]
         return (np.concatenate([p[0] for p in parts]),
                 np.vstack([np.atleast_2d(p[1]) for p in parts]))
     return cons

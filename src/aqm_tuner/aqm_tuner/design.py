@@ -35,8 +35,8 @@ import numpy as np
 
 from .cost import DEFAULT_W1, DEFAULT_W2, PsiEvaluator, Weights, weights as make_weights
 from .decay import MaxDecay, max_decay, shifted_counts
-from .decay_design import (NetworkDecay, check_decay, decay_start_points, joint_constraints,
-                           other_networks, unreachable_decay_reason)
+from .decay_design import (POLISH_MARGIN, NetworkDecay, check_decay, decay_start_points,
+                           joint_constraints, other_networks, unreachable_decay_reason)
 from .filter_search import check_filter_range, choose_filter
 from .linear_model import LoopModel, NormalisedGains, loop_model
 from .margins import Margins, margins as loop_margins
@@ -431,6 +431,19 @@ def _design_fixed(model: LoopModel, wts: Weights, sigma: float, noise_rms: float
                              joined=res.joined))
         if best is None or res.psi.psi < best.psi.psi:
             best = res
+    polish = None
+    if sigma > 0:
+        # the descents keep the roots DECAY_MARGIN inside the line; the best one is polished
+        # with the finer POLISH_MARGIN (issue 18, item 11)
+        res = minimise_psi(ev, best.x, lower=(1e-12, lo, -np.inf), upper=(np.inf, hi, np.inf),
+                           accept=accept, scale=scale,
+                           constraints=joint_constraints(model, sigma, others, POLISH_MARGIN),
+                           max_iterations=_max_iterations(sigma))
+        polish = StartRun(start=NormalisedGains.of(best.x), start_psi_grid=best.psi.psi,
+                          x=NormalisedGains.of(res.x), psi=res.psi.psi,
+                          iterations=res.iterations, converged=res.converged)
+        if res.psi.psi < best.psi.psi:
+            best = res
     x = best.x
     cert = (_screening_certificate(model, x, ev, noise) if screening else
             certify(model, x, ev, decay=sigma, noise_rms=noise_rms, noise_weight=noise_weight))
@@ -447,7 +460,8 @@ def _design_fixed(model: LoopModel, wts: Weights, sigma: float, noise_rms: float
                 f"the optimum at r = {x.tolist()} failed the decay certificate on N = "
                 f"{nd.N:g}, C = {nd.C:g}, Tp = {nd.Tp:g}: spectral abscissa "
                 f"{nd.spectral_abscissa:.3g}, roots right of -decay {nd.decay_roots}")
-    search = SearchLog(slices=len(r1r.slices), start_points=int(len(X)), starts=tuple(runs))
+    search = SearchLog(slices=len(r1r.slices), start_points=int(len(X)), starts=tuple(runs),
+                       polish=polish)
     return _result(model, x, cert, r1r, t0, wts, search, md, noise_weight, sigma, elsewhere,
                    fluid=not screening)
 

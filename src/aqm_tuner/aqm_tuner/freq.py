@@ -33,21 +33,25 @@ def frequency_grid(model: LoopModel, omega_end: float, *, per_period: int = 16,
         Logarithmic points up to 0.5 / (R0 + tau).
     omega_low : float, optional
         First point [rad/s] (default 1e-6 / (R0 + tau)); omega = 0 itself is
-        handled by the callers (limits).
+        handled by the callers (limits).  Beyond the knee 0.5 / (R0 + tau) (an
+        extension of a grid) the grid is ``omega_low`` and the uniform part's points
+        above it.
 
     Returns
     -------
     ndarray
-        Ascending frequencies [rad/s].
+        Strictly ascending frequencies [rad/s].
     """
     h = model.total_delay
     lo = omega_low if omega_low is not None else 1e-6 / h
     knee = min(0.5 / h, omega_end)
     step = 2.0 * math.pi / (per_period * h)
-    parts = [np.geomspace(lo, knee, n_log)]
+    # (a log part from a first point beyond the knee would run backwards: issue 18, item 11)
+    parts = [np.geomspace(lo, knee, n_log) if lo < knee else np.array([float(lo)])]
     if omega_end > knee:
         n = max(2, int(math.ceil((omega_end - knee) / step)) + 1)
-        parts.append(np.linspace(knee, omega_end, n)[1:])
+        uniform = np.linspace(knee, omega_end, n)[1:]
+        parts.append(uniform[uniform > lo])
     w = np.concatenate(parts)
     return w[w <= omega_end * (1 + 1e-15)]
 

@@ -15,14 +15,14 @@ __all__ = ["refine_roots", "golden_min", "sign_brackets", "parabola_vertex",
 
 
 def refine_roots(f, lo, hi, flo, fhi, iterations: int = 60):
-    """Vectorised Illinois (modified regula falsi) on brackets with f(lo) f(hi) < 0.
+    """Vectorised Illinois (modified regula falsi) on brackets with f(lo) f(hi) <= 0.
 
     Parameters
     ----------
     f : callable
         Vectorised: f(x) for an array x of one point per bracket.
     lo, hi, flo, fhi : array_like
-        Bracket ends and f there.
+        Bracket ends and f there (a bracket given as hi < lo is turned round).
     iterations : int
 
     Returns
@@ -31,10 +31,28 @@ def refine_roots(f, lo, hi, flo, fhi, iterations: int = 60):
         The roots.  Stops when every bracket is below 1e-13 relative or |f| is
         below 1e-14 of its values at the bracket ends (rounding level for the
         functions used here).
+
+    Raises
+    ------
+    ValueError
+        For a bracket whose ends have the same sign (no root is bracketed), or
+        non-finite ends.
     """
     lo, hi, flo, fhi = (np.array(v, dtype=float) for v in (lo, hi, flo, fhi))
     if lo.size == 0:
         return lo
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError("refine_roots: bracket ends must be finite")
+    bad = np.signbit(flo) == np.signbit(fhi)
+    bad &= (flo != 0) & (fhi != 0)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise ValueError(f"refine_roots: bracket [{lo.flat[k]!r}, {hi.flat[k]!r}] does not bracket "
+                         f"a root (f = {flo.flat[k]!r}, {fhi.flat[k]!r})")
+    back = hi < lo
+    if np.any(back):
+        lo, hi = np.where(back, hi, lo), np.where(back, lo, hi)
+        flo, fhi = np.where(back, fhi, flo), np.where(back, flo, fhi)
     ftol = 1e-14 * np.maximum(np.abs(flo), np.abs(fhi))
     side = np.zeros(lo.shape, int)
     x = 0.5 * (lo + hi)

@@ -163,16 +163,21 @@ class SearchLog:
     warm_start : bool
         The search was one descent from the previous design's gains
         (:func:`aqm_tuner.design.design` ``previous``), not the search over the whole region.
+    polish : StartRun or None
+        A decay-constrained design's last descent: from the best start's end with the roots
+        held the finer ``POLISH_MARGIN`` inside the line (:mod:`aqm_tuner.decay_design`).
     """
 
     slices: int
     start_points: int
     starts: tuple = ()
     warm_start: bool = False
+    polish: StartRun | None = None
 
     def to_dict(self) -> dict:
         return {"slices": self.slices, "start_points": self.start_points,
-                "starts": [s.to_dict() for s in self.starts], "warm_start": self.warm_start}
+                "starts": [s.to_dict() for s in self.starts], "warm_start": self.warm_start,
+                "polish": self.polish.to_dict() if self.polish else None}
 
 
 def _certificate_field(name: str, doc: str) -> property:

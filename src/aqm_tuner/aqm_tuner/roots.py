@@ -204,10 +204,15 @@ def _real_at_rounding(roots: np.ndarray) -> np.ndarray:
 
 def _distinct_upper(roots: np.ndarray) -> list:
     """Finite roots in the closed upper half plane (imaginary parts at rounding level
-    made 0), sorted by decreasing real part, near-duplicates (two starts that polish to
-    one root) merged."""
+    made 0; a root Newton reached in the lower half plane as its conjugate, also a root of
+    the real chi), sorted by decreasing real part, near-duplicates (two starts that polish
+    to one root) merged.
+
+    (Near a double real root an upper-half-plane start can converge to the lower one of the
+    nearly real pair: dropping it lost the rightmost root of a decay-constrained optimum,
+    where such a pair sits on the line Re s = -sigma.)"""
     roots = _real_at_rounding(roots[np.isfinite(roots)])
-    roots = roots[roots.imag >= 0]
+    roots = np.where(roots.imag < 0, np.conj(roots), roots)
     out: list[complex] = []
     for r in roots[np.argsort(-roots.real)]:
         if all(abs(r - q) > 1e-8 * max(1.0, abs(r)) for q in out):

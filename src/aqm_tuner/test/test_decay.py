@@ -7,7 +7,7 @@ import pytest
 
 from aqm_tuner.decay import (decay_slice, decay_truncation_frequency, max_decay, real_root_line,
                              shifted_counts, _shifted_solver)
-from aqm_tuner.design import NotStabilisable, design
+from aqm_tuner.design import NotStabilisable, design, evaluate
 from aqm_tuner.linear_model import loop_model
 from aqm_tuner.roots import QuasiPolynomial, rightmost_roots
 from aqm_tuner.stability import ideal_slice, nyquist_counts
@@ -140,7 +140,9 @@ def test_max_decay_with_a_long_latency_is_a_triple_root_and_a_pair():
     md = max_decay(m)
     assert md.method == "triple root and a pair"
     r = roots_of(m, md.r.as_array(), count=8)
-    assert np.max(r.real) <= -md.sigma + 1e-6
+    # a triple root is resolved only to about the cube root of the backward error (the
+    # three computed roots lie within 3e-5 of it, one of them a nearly real pair)
+    assert np.max(r.real) <= -md.sigma + 5e-5
     pair = r[r.imag > 1e-3]
     assert np.min(np.abs(pair.real + md.sigma)) < 1e-6          # a pair on the line
     assert shifted_counts(m, md.r.as_array(), md.sigma * 0.99)[0] == 0
@@ -251,16 +253,18 @@ def test_decay_design_at_a_double_real_root_reaches_the_optimum():
     """At sigma = 1.2 the optimum has a double real root on the line (chi = chi' = 0 at
     -sigma: a straight line of gains).  Without a constraint on the two real roots, every
     start stalled where the guard stopped it (Psi 3.0929, 3.1174, 3.1742, 3.1076, 3.2646);
-    with their mean constrained, the starts agree, below the best point found on that line
-    by a scan (3.08653 at r1 = 1.91) plus the margin's cost."""
+    with their mean constrained, the starts agree, within the margin's cost of the best point
+    found on that line by a scan (3.08653 at r1 = 1.91); the polish with the finer margin
+    ends below it (3.086487: the scan's r1 steps were coarse)."""
     d = design(*NOMINAL, decay=1.2)
     assert d.stable and d.certificate.decay_met
     psis = [s.psi for s in d.search.starts if s.converged]
     assert len(psis) >= 3 and max(psis) - min(psis) < 1e-5 * min(psis)
-    assert 3.0865 < d.psi < 3.0870
+    assert 3.0864 < d.psi < min(psis) and d.search.polish.converged
     r = roots_of(loop_model(*NOMINAL), d.r.as_array(), count=4)
-    real = np.sort(r[r.imag == 0].real)
-    assert real.size >= 2 and np.all(np.abs(real[-2:] + 1.2) < 1e-3)     # the double root
+    near = r[np.abs(r.imag) < 1e-4]                   # the double root: two real or a nearly real pair
+    assert np.all(np.abs(near.real + 1.2) < 1e-3) and near.size >= 1
+    assert d.spectral_abscissa == pytest.approx(-1.2, abs=1e-4)
 
 
 def test_decay_on_more_networks_is_certified_on_each():
@@ -303,3 +307,15 @@ def test_decay_design_near_max_decay_converges():
     for d in (d14, d15):
         assert d.certificate.decay_met and all(s.converged for s in d.search.starts)
     assert d14.psi < d15.psi < 3.5
+
+
+def test_decay_design_reaches_the_feasible_point_below_it():
+    """Issue 18, item 11: at sigma = 1.28334 (0.8 max_decay) the design stopped at Psi
+    3.23459 (the roots held 1e-4 inside the line, where two real roots nearly collide)
+    while r = (1.476207938, 1.832320863, 0.776857623) is feasible with Psi 3.2345396."""
+    sigma = 1.28334
+    point = evaluate(1.476207938, 1.832320863, 0.776857623, *NOMINAL, decay=sigma)
+    assert point.certificate.decay_met and point.psi == pytest.approx(3.2345396, abs=1e-7)
+    d = design(*NOMINAL, decay=sigma)
+    assert d.certificate.decay_met and d.spectral_abscissa <= -sigma
+    assert d.psi <= point.psi

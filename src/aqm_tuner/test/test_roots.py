@@ -110,3 +110,20 @@ def test_polish_roots_finds_both_roots_of_a_pair_that_split_or_merged():
     r = polish_roots(qp, [-1.55 + 1.67j, -5.3 + 14j])
     np.testing.assert_allclose(r, rightmost_roots(qp, count=4)[2:], rtol=1e-10)
     assert polish_roots(qp, [np.nan]).size == 0
+
+
+def test_a_nearly_double_root_reached_in_the_lower_half_plane_is_kept():
+    """At the polished sigma = 1.2 optimum (two real roots within 1e-6 of -1.20001) the
+    collocation's upper eigenvalue of the pair polished to the *lower* root of a nearly real
+    pair, which was dropped: the reported abscissa was -1.5233 for N = 24.  The argument
+    principle on the shifted lines counts the two roots independently."""
+    from aqm_tuner.decay import shifted_counts
+    from aqm_tuner.linear_model import loop_model
+
+    m = loop_model(50, 300, 0.2, 100)
+    x = np.array([1.492707653764097, 1.9142372162413313, 0.8322247581531372])
+    assert shifted_counts(m, x, 1.1999)[0] == 0 and shifted_counts(m, x, 1.2001)[0] == 2
+    qp = QuasiPolynomial.from_terms(m.quasi_polynomial(*x))
+    for N in (12, 24, 40):
+        r = rightmost_roots(qp, count=4, N=N)
+        assert -1.2001 < np.max(r.real) < -1.1999
