@@ -1,11 +1,16 @@
 """``aqm design | region | evaluate | plot``: the tuner core on the command line.
 
 Every verb takes the network (``--N --C --Tp --q0``), the coefficient
-convention, the loop (``--sample-period --latency --derivative-filter-tc``)
-and the weights (``--w1-num/--w1-den/--w2-num/--w2-den``, descending powers of
-s); ``--json`` prints one JSON object on stdout instead of the table.  A bad
-value is refused with its name, the value and the allowed range (exit status
-2); a network no PID can stabilise exits with status 1 and the reason.
+convention, the loop (``--sample-period --latency --derivative-filter-tc``),
+the plant's calibration (``--gain-factor --extra-delay``) and the weights
+(``--w1-num/--w1-den/--w2-num/--w2-den``, descending powers of s); ``design``
+and ``evaluate`` the noise the cost prices (``--noise-rms --noise-weight``),
+``design`` the range it chooses the derivative filter in
+(``--derivative-filter-range LOW:HIGH``) and a named design (``--profile``:
+:mod:`aqm_tuner.profiles`; the flags given win over it).  ``--json`` prints one
+JSON object on stdout instead of the table.  A bad value is refused with its
+name, the value and the allowed range (exit status 2); a network no PID can
+stabilise exits with status 1 and the reason.
 
 Only numpy is imported for ``design``, ``region`` and ``evaluate`` (matplotlib
 only when a plot is written), so ``aqm design`` answers in well under a second.
@@ -23,6 +28,7 @@ from dataclasses import replace
 from aqm_common.params import ParameterError, ParamSpec, validate
 
 from aqm_tuner.params import TUNER_PARAMS
+from aqm_tuner.profiles import PROFILES, profile as named_profile
 from aqm_common.text import fmt, key_value_table
 from aqm_tuner.report import design_rows
 
@@ -31,6 +37,12 @@ from aqm_tuner.report import design_rows
 _TUNER = {s.name: s for s in TUNER_PARAMS}
 NETWORK = tuple(_TUNER[n] for n in ("N", "C", "Tp", "q0"))
 LOOP = tuple(replace(_TUNER[n], default=0.0) for n in ("sample_period", "latency", "derivative_filter_tc"))
+#: the plant description's calibration (every verb) and the cost's noise term (design, evaluate)
+CALIBRATION = tuple(_TUNER[n] for n in ("gain_factor", "extra_delay"))
+NOISE = tuple(_TUNER[n] for n in ("noise_rms", "noise_weight"))
+#: the values a verb resolves (defaults, then a profile's, then the flags given)
+_RESOLVED = tuple(s.name for s in LOOP + CALIBRATION + NOISE) + (
+    "derivative_filter_min", "derivative_filter_max")
 POINT = (
     ParamSpec("r0", 1.0, "normalised integral gain K Ki (> 0 for stability)"),
     ParamSpec("r1", 1.0, "normalised proportional gain K Kp"),
@@ -81,6 +93,22 @@ def _decay_network(text: str) -> tuple[float, float, float]:
     return tuple(_typed(_TUNER[name])(v) for name, v in zip(("N", "C", "Tp"), parts))
 
 
+def _filter_range(text: str) -> tuple[float, float]:
+    """``LOW:HIGH`` [s]: the range in which the design chooses the derivative filter."""
+    lo_spec, hi_spec = _TUNER["derivative_filter_min"], _TUNER["derivative_filter_max"]
+    a, sep, b = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(
+            f"derivative-filter-range = {text!r} must be LOW:HIGH [s] with 0 < LOW < HIGH <= "
+            f"{hi_spec.max:g}")
+    lo, hi = _typed(lo_spec)(a), _typed(hi_spec)(b)
+    if not 0 < lo < hi:
+        raise argparse.ArgumentTypeError(
+            f"derivative-filter-range = {text!r} is out of range: must be LOW:HIGH with "
+            f"0 < LOW < HIGH <= {hi_spec.max:g} s")
+    return lo, hi
+
+
 def _coeffs(spec: ParamSpec):
     """Comma-separated coefficients, validated by the tuner's parameter spec (range, length)."""
     name = spec.name.replace("_", "-")
@@ -115,10 +143,31 @@ def _add_common(p: argparse.ArgumentParser, verb: str) -> None:
     p.add_argument("--coefficients", choices=("derived", "paper"), default="derived",
                    help="s^2 coefficient of D(s): 'derived' W0 R0^2 (the linearisation, default) "
                         "or 'paper' W0 R0 (the paper's numerical example)")
-    g = p.add_argument_group("loop (digital PID as implemented by aqm_pid_controller)")
+    g = loop_group = p.add_argument_group("loop (digital PID as implemented by aqm_pid_controller)")
     for spec in LOOP:
         g.add_argument("--" + spec.name.replace("_", "-"), dest=spec.name, type=_typed(spec),
-                       default=spec.default, help=f"{spec.describe()} (default {spec.default:g})")
+                       default=None, help=f"{spec.describe()} (default {spec.default:g})")
+    g = p.add_argument_group("calibration of the plant (default: the fluid model)")
+    for spec, metavar in zip(CALIBRATION, ("K", "S")):
+        g.add_argument("--" + spec.name.replace("_", "-"), dest=spec.name, type=_typed(spec),
+                       default=None, metavar=metavar,
+                       help=f"{spec.describe()} (default {spec.default:g})")
+    if verb in ("design", "evaluate"):
+        g = p.add_argument_group("noise the cost prices (default: none, the paper's cost)")
+        for spec, metavar in zip(NOISE, ("Q", "W")):
+            g.add_argument("--" + spec.name.replace("_", "-"), dest=spec.name, type=_typed(spec),
+                           default=None, metavar=metavar,
+                           help=f"{spec.describe()} (default {spec.default:g})")
+    if verb == "design":
+        loop_group.add_argument("--derivative-filter-range", dest="derivative_filter_range",
+                       type=_filter_range, default=None, metavar="LOW:HIGH",
+                       help="choose the derivative filter time constant Tf [s] in [LOW, HIGH] "
+                            "(minimising the cost; the certificate is for the Tf chosen); "
+                            "default: the fixed --derivative-filter-tc")
+        p.add_argument("--profile", choices=tuple(PROFILES), default=None,
+                       help="a named design: " + "; ".join(
+                           f"'{n}': {pr.summary}" for n, pr in PROFILES.items())
+                           + " (aqm_tuner.profiles; the flags given win over it)")
     g = p.add_argument_group("weights W(s) = num(s)/den(s), comma-separated, descending powers")
     helps = {"w1_num": "W1 numerator (default 0.01,1: 1 + 0.01 s)",
              "w1_den": "W1 denominator (default 1,0.01: s + 0.01)",
@@ -172,9 +221,49 @@ def add_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
                             help="prefix of the file names (default none)")
 
 
+def resolve_values(args) -> dict:
+    """The loop, calibration, noise and filter-range values of a verb (tuner parameter
+    names): the CLI's defaults (the continuous PID on the fluid plant, the paper's cost),
+    then the profile's (``--profile``), then the flags given.  The result is also set on
+    ``args`` (so ``args.sample_period`` ... are the values in force)."""
+    vals = {s.name: s.default for s in LOOP + CALIBRATION + NOISE}
+    vals.update(derivative_filter_min=0.0, derivative_filter_max=0.0)
+    name = getattr(args, "profile", None)
+    if name:
+        vals.update({k: v for k, v in named_profile(name).tuner.items() if k in _RESOLVED})
+    for k in vals:
+        given = getattr(args, k, None)
+        if given is not None:
+            vals[k] = given
+    rng = getattr(args, "derivative_filter_range", None)
+    if rng is not None:
+        vals["derivative_filter_min"], vals["derivative_filter_max"] = rng
+    for k, v in vals.items():
+        setattr(args, k, v)
+    return vals
+
+
+def _plant(args):
+    """The plant description of the resolved values (ValueError naming a bad one)."""
+    from aqm_tuner.design import design_model
+
+    return design_model(*_net(args), coefficients=args.coefficients,
+                        sample_period=args.sample_period, latency=args.latency,
+                        derivative_filter_tc=args.derivative_filter_tc,
+                        gain_factor=args.gain_factor, extra_delay=args.extra_delay)
+
+
+def _weights(args) -> dict:
+    return dict(w1=(args.w1_num, args.w1_den), w2=(args.w2_num, args.w2_den))
+
+
+def _noise(args) -> dict:
+    return dict(noise_rms=getattr(args, "noise_rms", 0.0) or 0.0,
+                noise_weight=getattr(args, "noise_weight", _TUNER["noise_weight"].default))
+
+
 def _kwargs(args) -> dict:
-    return dict(coefficients=args.coefficients, w1=(args.w1_num, args.w1_den),
-                w2=(args.w2_num, args.w2_den), sample_period=args.sample_period,
+    return dict(coefficients=args.coefficients, **_weights(args), sample_period=args.sample_period,
                 latency=args.latency, derivative_filter_tc=args.derivative_filter_tc)
 
 
@@ -191,12 +280,25 @@ def _header(args) -> str:
     extra = []
     if args.latency:
         extra.append(f"latency {args.latency:g} s")
-    if args.derivative_filter_tc:
+    if getattr(args, "derivative_filter_max", 0.0):
+        extra.append(f"derivative filter chosen in [{args.derivative_filter_min:g}, "
+                     f"{args.derivative_filter_max:g}] s")
+    elif args.derivative_filter_tc:
         extra.append(f"derivative filter {args.derivative_filter_tc:g} s")
     if extra:
         loop += " (" + ", ".join(extra) + ")"
-    return (f"N = {args.N:g} flows, C = {args.C:g} packets/s, Tp = {args.Tp:g} s, "
-            f"q0 = {args.q0:g} packets; {args.coefficients} coefficients; {loop}")
+    plant = "fluid plant"
+    if args.gain_factor != 1.0 or args.extra_delay != 0.0:
+        plant = (f"calibrated plant (gain factor {args.gain_factor:g}, extra delay "
+                 f"{args.extra_delay:g} s)")
+    cost = ""
+    if getattr(args, "noise_rms", 0.0):
+        cost = (f"; cost Psi + noise term (noise {args.noise_rms:g} packets rms, weight "
+                f"{args.noise_weight:g})")
+    name = getattr(args, "profile", None)
+    return ((f"profile {name}: " if name else "")
+            + f"N = {args.N:g} flows, C = {args.C:g} packets/s, Tp = {args.Tp:g} s, "
+            f"q0 = {args.q0:g} packets; {args.coefficients} coefficients; {plant}; {loop}{cost}")
 
 
 def _print(args, obj: dict, rows: list, title: str) -> None:
@@ -211,19 +313,38 @@ def _print(args, obj: dict, rows: list, title: str) -> None:
 def _run_design(args) -> int:
     from aqm_tuner.design import design
 
+    vals = resolve_values(args)
     if any(isinstance(v, tuple) for v in _net(args)):
         if _decay(args) > 0:
             raise ValueError(f"--decay {_decay(args):g} with a box of networks is not supported: "
                              "give one network (or --decay 0)")
+        beyond = [k for k in ("gain_factor", "extra_delay", "noise_rms", "derivative_filter_max")
+                  if vals[k] != _TUNER[k].default] + (["profile"] if args.profile else [])
+        if beyond:
+            raise ValueError("a box of networks (the robust design) is on the fluid plant with a "
+                             "fixed filter and the paper's cost: " + ", ".join(
+                                 "--" + k.replace("_", "-") for k in beyond)
+                             + " is not supported there; give one network")
         return _run_robust(args)
     if args.decay_networks and not _decay(args) > 0:
         raise ValueError("--decay-network needs --decay SIGMA > 0 (the decay rate that must hold "
                          "on those networks as well)")
-    res = design(*_net(args), **_kwargs(args), decay=_decay(args),
+    rng = None if vals["derivative_filter_max"] == 0 else (vals["derivative_filter_min"],
+                                                           vals["derivative_filter_max"])
+    res = design(plant=_plant(args), **_weights(args), **_noise(args), decay=_decay(args),
+                 derivative_filter_range=rng,
                  decay_networks=[tuple(n) for n in args.decay_networks] or None)
     d = res.to_dict()
+    if args.profile:
+        d["profile"] = named_profile(args.profile).to_dict()
     rows = design_rows(d) + [("time", f"{d['seconds']:.3f} s")]
-    _print(args, d, rows, "certified optimum of the mixed sensitivity")
+    if args.profile and d["profile"]["controller"]:
+        rows.append(("controller", ", ".join(f"{k} = {v}" for k, v in
+                                             d["profile"]["controller"].items())
+                     + f" (the {args.profile} profile's; set it on the controller)"))
+    title = ("certified optimum of the mixed sensitivity" if not _noise(args)["noise_rms"]
+             else "certified optimum of the mixed sensitivity plus the noise term")
+    _print(args, d, rows, title)
     return 0
 
 
@@ -258,7 +379,8 @@ def _run_robust(args) -> int:
 def _run_evaluate(args) -> int:
     from aqm_tuner.design import evaluate
 
-    d = evaluate(args.r0, args.r1, args.r2, *_net(args), **_kwargs(args),
+    resolve_values(args)
+    d = evaluate(args.r0, args.r1, args.r2, plant=_plant(args), **_weights(args), **_noise(args),
                  decay=_decay(args)).to_dict()
     m = d["margins"]
     rows = [
@@ -323,19 +445,18 @@ def _writable_dir(path: str, flag: str) -> None:
 def _run_region(args) -> int:
     from aqm_tuner.cost import weights
     from aqm_common.jsonutil import to_jsonable
-    from aqm_tuner.design import check_point, design, design_model
+    from aqm_tuner.design import check_point, design
     from aqm_tuner.stability import r1_range, region
 
     if args.plot:
         _writable_file(args.plot, "--plot")
-    kw = _kwargs(args)
-    model = design_model(*_net(args), coefficients=args.coefficients,
-                         sample_period=args.sample_period, latency=args.latency,
-                         derivative_filter_tc=args.derivative_filter_tc)
+    resolve_values(args)
+    kw = _weights(args)
+    model = _plant(args)
     wts = weights(kw["w1"], kw["w2"])
     r1 = args.r1
     if r1 is None:
-        r1 = design(*_net(args), **kw).r.r1
+        r1 = design(plant=model, **kw).r.r1
     check_point(model, 1.0, r1, model.op.R0)
     sl = region(model, r1)
     d = sl.to_dict()
@@ -392,7 +513,7 @@ def _run_plot(args) -> int:
 
     from . import tuning_figures as plots
     from aqm_tuner.cost import weights
-    from aqm_tuner.design import design, design_model, min_psi_curve
+    from aqm_tuner.design import design, min_psi_curve
     from aqm_tuner.stability import region
 
     if not 2 <= args.points <= 400:
@@ -402,12 +523,11 @@ def _run_plot(args) -> int:
     def name(base: str) -> str:
         return os.path.join(args.out, args.prefix + base)
 
-    kw = _kwargs(args)
-    model = design_model(*_net(args), coefficients=args.coefficients,
-                         sample_period=args.sample_period, latency=args.latency,
-                         derivative_filter_tc=args.derivative_filter_tc)
+    resolve_values(args)
+    kw = _weights(args)
+    model = _plant(args)
     wts = weights(kw["w1"], kw["w2"])
-    res = design(*_net(args), **kw)
+    res = design(plant=model, **kw)
     written = []
     if args.what in ("g", "all"):
         written += plots.plot_g(model, res.r1_range, name("g_omega.png"), name("g_omega_zoom.png"))

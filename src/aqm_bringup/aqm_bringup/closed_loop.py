@@ -26,7 +26,7 @@ import numpy as np
 from aqm_common.params import ParameterError
 from aqm_common.timeutil import ns_to_sec
 
-from aqm_tuner.params import controller_values, design_kwargs
+from aqm_tuner.params import controller_values, design_inputs, design_kwargs
 from .stack_config import StackConfig
 from .trace import Trace, rows_to_columns, sample_row
 
@@ -97,7 +97,7 @@ def tuned_controller_values(config: StackConfig, tune: bool = True) -> tuple[dic
     from aqm_tuner.design import design
 
     try:
-        result = design(**design_kwargs(config.tuner)).to_dict()
+        result = design(**design_inputs(config.tuner)).to_dict()
     except ParameterError:
         raise
     except (ValueError, ArithmeticError) as exc:
@@ -178,7 +178,7 @@ def simulate(config: StackConfig, *, tune: bool = True,
                 candidate = {**tuner, **validate_all(TUNER_PARAMS, changes)}
                 # warm-started from the newest design, as the tuner node does (bit for bit)
                 previous = designs[-1][1] if designs else None
-                new = design(**design_kwargs(candidate), previous=previous).to_dict()
+                new = design(**design_inputs(candidate), previous=previous).to_dict()
             except (ValueError, ArithmeticError) as exc:    # ParameterError is a ValueError
                 event.outcome = f"refused: {exc}"
                 continue
@@ -224,6 +224,7 @@ def paper_comparison(config: StackConfig, design: dict[str, Any]) -> list[dict[s
     K = design["operating_point"]["K"]
     R0 = design["operating_point"]["R0"]
     kw = {k: v for k, v in design_kwargs(tu).items() if k not in ("N", "C", "Tp", "q0")}
+    kw["derivative_filter_tc"] = design["loop"]["derivative_filter_tc"]     # the one it chose
     g = design["gains"]
     points = {"tuner's design": (g["Kp"], g["Ki"], g["Kd"]), **PAPER_POINTS}
     # the controller as the tuner sets it up (p_ff, q_ref, filter), with each point's gains

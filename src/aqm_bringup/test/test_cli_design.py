@@ -90,6 +90,32 @@ OUTSIDE_THE_DESIGN_DOMAIN = [
                                             "(continuous PID) or in [0.0001, R0 = 0.533333] s"),
     (["design", "--latency", "11"], "latency = 11.0 is out of range: must be in [0, 10]"),
 ]
+# the plant's calibration, the noise term, the filter range, the profile (issue 16)
+NOISE_AWARE = [
+    (["design", "--gain-factor", "0"], "gain_factor = 0.0 is out of range: must be in [0.1, 10]"),
+    (["design", "--gain-factor", "x"], "gain_factor = 'x' is not a number"),
+    (["evaluate", "--r0", "1", "--r1", "2", "--r2", "1", "--gain-factor", "11"],
+     "gain_factor = 11.0 is out of range"),
+    (["region", "--extra-delay", "-1"], "extra_delay = -1.0 is out of range: must be in [0, 10]"),
+    (["design", "--extra-delay", "10", "--N", "1", "--C", "300", "--Tp", "0", "--q0", "3"],
+     "the loop delay tau = sample_period/2 + latency + extra_delay = 10 s must be <= 20 R0"),
+    (["design", "--noise-rms", "-1"], "noise_rms = -1.0 is out of range: must be in [0, 1000]"),
+    (["design", "--noise-rms", "1e9"], "noise_rms = 1000000000.0 is out of range"),
+    (["design", "--noise-rms", "nan"], "noise_rms = nan is not finite: must be in [0, 1000]"),
+    (["design", "--noise-rms", "8"], "noise_rms = 8.0 needs a digital loop"),
+    (["design", "--noise-weight", "-2"], "noise_weight = -2.0 is out of range: must be in [0, 1000]"),
+    (["design", "--derivative-filter-range", "0.5:0.1"],
+     "derivative-filter-range = '0.5:0.1' is out of range: must be LOW:HIGH with 0 < LOW < HIGH <= 10 s"),
+    (["design", "--derivative-filter-range", "0.1"], "must be LOW:HIGH [s]"),
+    (["design", "--derivative-filter-range", "0:1"], "0 < LOW < HIGH"),
+    (["design", "--derivative-filter-range", "0.1:20"], "derivative_filter_max = 20.0 is out of range"),
+    (["design", "--sample-period", "0.01", "--derivative-filter-range", "0.01:1", "--decay", "0.5"],
+     "with a decay rate is not supported"),
+    (["design", "--profile", "fluid"], "invalid choice: 'fluid'"),
+    (["design", "--profile", "packet", "--sample-period", "0"], "needs a digital loop"),
+    (["design", "--N", "45:55", "--noise-rms", "8", "--sample-period", "0.01"],
+     "--noise-rms is not supported there"),
+]
 # a box of networks: every vertex is checked
 BOX_VERTICES = [
     (["design", "--N", "0.01:60"], "W0 = R0 C / N = 16000 packets is out of range"),
@@ -98,7 +124,8 @@ BOX_VERTICES = [
 ]
 
 
-@pytest.mark.parametrize("args, text", REFUSED + WERE_TRACEBACKS + OUTSIDE_THE_DESIGN_DOMAIN + BOX_VERTICES)
+@pytest.mark.parametrize("args, text", REFUSED + WERE_TRACEBACKS + OUTSIDE_THE_DESIGN_DOMAIN
+                         + NOISE_AWARE + BOX_VERTICES)
 def test_bad_flags_are_refused_with_value_and_range(args, text):
     p = aqm(*args)
     assert p.returncode == 2, p.stderr
@@ -201,3 +228,26 @@ def test_decay_on_a_further_network_is_certified_there():
     g, op = d["gains"], operating_point(40, 250, 0.3, 100)
     ev = evaluate(op.K * g["Ki"], op.K * g["Kp"], op.K * g["Kd"] + op.R0, 40, 250, 0.3, 100)
     assert ev.stable and ev.spectral_abscissa == pytest.approx(net["spectral_abscissa"], abs=1e-6)
+
+
+def test_packet_profile_json_has_both_certificates_and_the_filter_chosen():
+    p = aqm("design", "--profile", "packet", "--gain-factor", "1.4", "--noise-rms", "0.89",
+            "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    assert d["profile"]["name"] == "packet"
+    assert d["profile"]["controller"]["anti_windup"] in ("conditional_integration_pi",
+                                                        "back_calculation_pi")
+    assert d["calibration"]["gain_factor"] == 1.4 and d["calibration"]["calibrated"]
+    assert d["noise_rms"] == 0.89 and d["cost"] == pytest.approx(d["psi"] + d["noise_term"])
+    assert d["fluid"]["stable"] and d["stable"] and d["loop"]["sample_period"] == 0.01
+    rng = d["derivative_filter"]["range"]
+    assert rng[0] <= d["loop"]["derivative_filter_tc"] == d["derivative_filter"]["chosen"] <= rng[1]
+    # the same through the library
+    from aqm_tuner.linear_model import loop_model
+    lib = design(plant=loop_model(50, 300, 0.2, 100, sample_period=0.01, gain_factor=1.4),
+                 noise_rms=0.89, noise_weight=d["noise_weight"], derivative_filter_range=tuple(rng))
+    assert d["gains"] == pytest.approx(lib.gains.to_dict(), rel=1e-9)
+    t = aqm("design", "--profile", "packet", "--gain-factor", "1.4", "--noise-rms", "0.89")
+    assert t.returncode == 0 and "fluid model" in t.stdout and "derivative filter" in t.stdout
+    assert "calibration" in t.stdout and "anti_windup" in t.stdout

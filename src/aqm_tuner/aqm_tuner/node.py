@@ -28,7 +28,8 @@ restart) is :class:`aqm_tuner.push.PushBookkeeping`.
 - A newer request supersedes a running design (its result is discarded).  A
   design that fails anyway is logged and published; the controller keeps its gains.
 - Each design is pushed (Kp, Ki, Kd, the feed-forward p0, q_ref = q0 and the
-  derivative filter constant) with one ``set_parameters_atomically`` call through
+  derivative filter constant the design was made for: the one it chose when
+  ``derivative_filter_min``/``_max`` give it a range) with one ``set_parameters_atomically`` call through
   rclpy's :class:`~rclpy.parameter_client.AsyncParameterClient`.
 - A watch timer (wall clock, ``watch_period``) finds the controller, compares its
   parameters with the design and re-pushes when they differ (a restarted
@@ -61,7 +62,7 @@ from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, qu
                             run_node)
 
 from . import params as tuner_params
-from .params import DESIGN_KEYS, TUNER_PARAMS, controller_values, design_kwargs
+from .params import DESIGN_KEYS, TUNER_PARAMS, controller_values, design_inputs
 from .push import DESIGNED, FAILED, DesignJob, Push, PushBookkeeping, result_values
 from .report import design_summary, design_table
 
@@ -153,7 +154,7 @@ class TunerNode(Node):
             if job is None:
                 return
             try:
-                result = design(**design_kwargs(job.values), previous=self._previous).to_dict()
+                result = design(**design_inputs(job.values), previous=self._previous).to_dict()
                 target = controller_values(result, job.values)
             except Exception as exc:  # noqa: BLE001 - any failure is reported, none kills the worker
                 reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"

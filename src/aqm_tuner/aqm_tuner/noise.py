@@ -176,6 +176,15 @@ class NoiseTerm:
         L = self.lhat[None, :] * kc
         return kc, L
 
+    def integrand(self, x, omega) -> np.ndarray:
+        """|C(jw) S(jw)|^2 [1/packet^2] at gains x = (r0, r1, r2) and frequencies omega [rad/s]
+        (the term's integrand before T/pi and the scale; C = K_C / K)."""
+        m = self.model
+        w = np.asarray(omega, dtype=float)
+        kc = m.controller(w, *x)
+        L = m.lhat(w) * kc
+        return np.abs(kc / (1.0 + L)) ** 2 / m.K ** 2
+
     def h2(self, X) -> np.ndarray:
         """(T/pi) int |K_C S|^2 dw for each row (r0, r1, r2) of X (dimensionless)."""
         kc, L = self._parts(X)

@@ -1,7 +1,12 @@
 """Parameters of the ``aqm_tuner`` node (pure: no rclpy).
 
 The nominal network the design is made for, the cost weights, the coefficient
-convention, the digital loop it designs for, and how it talks to the controller.
+convention, the digital loop it designs for, the calibration of the plant
+(``gain_factor``, ``extra_delay``), the noise the cost prices (``noise_rms``,
+``noise_weight``), the range in which the design chooses the derivative filter, and
+how it talks to the controller.  :func:`plant_description` and :func:`design_inputs`
+turn the values into the plant description and the arguments of
+:func:`aqm_tuner.design.design`.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from aqm_pid_controller.params import SPECS as _CONTROLLER_SPECS
 
 from .cost import DEFAULT_W1, DEFAULT_W2
 from .linear_model import DOMAIN
+from .noise import NOISE_RMS_MAX, NOISE_WEIGHT, NOISE_WEIGHT_MAX
 
 #: the controller's default derivative filter: the tuner designs for what the controller runs
 _TF_DEFAULT = next(s.default for s in _CONTROLLER_SPECS if s.name == "derivative_filter_tc")
@@ -20,7 +26,9 @@ _TF_DEFAULT = next(s.default for s in _CONTROLLER_SPECS if s.name == "derivative
 #: parameters whose change means a new design (a SetParameters call on any of
 #: them retunes; a refused design refuses the whole set)
 DESIGN_KEYS = ("N", "C", "Tp", "q0", "coefficients", "w1_num", "w1_den", "w2_num", "w2_den",
-               "sample_period", "latency", "derivative_filter_tc", "decay")
+               "sample_period", "latency", "derivative_filter_tc", "decay", "gain_factor",
+               "extra_delay", "noise_rms", "noise_weight", "derivative_filter_min",
+               "derivative_filter_max")
 
 _D = DOMAIN
 _CMAX = _D.weight_coefficient_max
@@ -60,6 +68,26 @@ TUNER_PARAMS = [
     ParamSpec("decay", 0.0, "decay rate the design guarantees: every characteristic root left "
               "of Re s = -decay (0: any stabilising PID; must be below the network's max_decay, "
               "checked by aqm_tuner.params.check)", "1/s", min=0.0, max=1e3),
+    ParamSpec("gain_factor", 1.0, "calibration: static gain factor K_real / K_fluid multiplying "
+              "the plant's gain (1: the fluid model; the certificate is made on the calibrated "
+              "model, the result also certifies the fluid one)", "", min=_D.gain_factor_min,
+              max=_D.gain_factor_max),
+    ParamSpec("extra_delay", 0.0, "calibration: effective delay added to the loop delay (0: the "
+              "fluid model; the loop delay sample_period/2 + latency + extra_delay is bounded by "
+              "the design domain)", "s", min=0.0, max=_D.extra_delay_max),
+    ParamSpec("noise_rms", 0.0, "rms of the white noise of the queue samples at the sample "
+              "period that the cost prices (noise-aware term noise_weight (sigma_p/p0)^2; 0: the "
+              "paper's cost; needs sample_period > 0)", "packets", min=0.0, max=NOISE_RMS_MAX),
+    ParamSpec("noise_weight", NOISE_WEIGHT, "weight of the cost's noise-aware term", "",
+              min=0.0, max=NOISE_WEIGHT_MAX),
+    ParamSpec("derivative_filter_min", 0.0, "the design chooses the derivative filter time "
+              "constant in [derivative_filter_min, derivative_filter_max] and pushes the one "
+              f"chosen (both 0: the fixed derivative_filter_tc; else 0 < min < max <= "
+              f"{_D.derivative_filter_max:g} s; not with decay > 0)", "s", min=0.0,
+              max=_D.derivative_filter_max),
+    ParamSpec("derivative_filter_max", 0.0, "upper end of the range in which the design "
+              "chooses the derivative filter time constant (see derivative_filter_min)", "s",
+              min=0.0, max=_D.derivative_filter_max),
     ParamSpec("controller_node", "aqm_pid_controller", "controller node to push gains to "
               "(relative names resolve in the tuner's namespace)", read_only=True),
     ParamSpec("auto_push", True, "push every design to the controller, and re-push when the "
@@ -99,14 +127,19 @@ def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None
         The reason the set is refused, naming the value and the allowed range.
     """
     from .cost import weights
-    from .linear_model import loop_model
+    from .filter_search import check_filter_range
+    from .noise import check_noise
 
-    kw = design_kwargs(candidate)
     try:
-        model = loop_model(kw["N"], kw["C"], kw["Tp"], kw["q0"], coefficients=kw["coefficients"],
-                           sample_period=kw["sample_period"], latency=kw["latency"],
-                           derivative_filter_tc=kw["derivative_filter_tc"])
+        model = plant_description(candidate)
+        kw = design_inputs(candidate, model)
         weights(kw["w1"], kw["w2"])
+        check_noise(model, kw["noise_rms"], kw["noise_weight"])
+        tf_range = check_filter_range(kw["derivative_filter_range"])
+        if tf_range is not None and kw["decay"] > 0:
+            return (f"derivative_filter_min, derivative_filter_max = {tf_range[0]:g}, "
+                    f"{tf_range[1]:g} s with decay = {kw['decay']:g} 1/s is not supported: "
+                    "set both to 0 (a fixed derivative_filter_tc) or decay = 0")
         if kw["decay"] > 0:
             from .decay import max_decay
 
@@ -119,8 +152,56 @@ def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None
     return None
 
 
+def plant_description(values: Mapping[str, Any]):
+    """The plant description (:class:`aqm_tuner.linear_model.LoopModel`) of tuner values:
+    the network, the coefficients, the loop and the calibration (``gain_factor``,
+    ``extra_delay``; 1 and 0 when absent).  ValueError naming a bad value."""
+    from .linear_model import loop_model
+
+    return loop_model(values["N"], values["C"], values["Tp"], values["q0"],
+                      coefficients=values["coefficients"], sample_period=values["sample_period"],
+                      latency=values["latency"], derivative_filter_tc=values["derivative_filter_tc"],
+                      gain_factor=values.get("gain_factor", 1.0),
+                      extra_delay=values.get("extra_delay", 0.0))
+
+
+def filter_range(values: Mapping[str, Any]) -> tuple[float, float] | None:
+    """(derivative_filter_min, derivative_filter_max) [s], or None when both are 0 (absent)."""
+    lo, hi = float(values.get("derivative_filter_min", 0.0)), float(values.get("derivative_filter_max", 0.0))
+    return None if lo == 0.0 and hi == 0.0 else (lo, hi)
+
+
+def design_inputs(values: Mapping[str, Any], plant=None) -> dict[str, Any]:
+    """The arguments of :func:`aqm_tuner.design.design` from the tuner's parameters: the
+    plant description (``plant``, built by :func:`plant_description` unless given), the
+    weights, the decay rate, the noise term and the derivative filter range.
+
+    Parameters
+    ----------
+    values : mapping
+        Tuner values (:data:`TUNER_PARAMS` names; the calibration, noise and filter-range
+        ones optional, default the plain design's).
+    plant : LoopModel, optional
+
+    Returns
+    -------
+    dict
+        A retune can add ``previous=`` (the current design) for a warm start.
+    """
+    return dict(
+        plant=plant if plant is not None else plant_description(values),
+        w1=(tuple(values["w1_num"]), tuple(values["w1_den"])),
+        w2=(tuple(values["w2_num"]), tuple(values["w2_den"])),
+        decay=values.get("decay", 0.0), noise_rms=values.get("noise_rms", 0.0),
+        noise_weight=values.get("noise_weight", NOISE_WEIGHT),
+        derivative_filter_range=filter_range(values),
+    )
+
+
 def design_kwargs(values: Mapping[str, Any]) -> dict[str, Any]:
-    """Keyword arguments of :func:`aqm_tuner.design.design` from the tuner's parameters.
+    """Keyword arguments of the plain design (:func:`aqm_tuner.design.design` on the fluid
+    plant with the paper's cost: no calibration, noise term or filter choice) from the
+    tuner's parameters; :func:`design_inputs` is the design the values ask for.
 
     Parameters
     ----------
@@ -130,7 +211,7 @@ def design_kwargs(values: Mapping[str, Any]) -> dict[str, Any]:
     Returns
     -------
     dict
-        A retune can add ``previous=`` (the current design) for a warm start.
+        The network, coefficients, weights, loop and decay rate.
     """
     return dict(
         N=values["N"], C=values["C"], Tp=values["Tp"], q0=values["q0"],
@@ -148,9 +229,11 @@ def controller_values(result: Mapping[str, Any], values: Mapping[str, Any]) -> d
     Parameters
     ----------
     result : mapping
-        ``DesignResult.to_dict()`` (reads ``gains`` and ``operating_point.p0``).
+        ``DesignResult.to_dict()`` (reads ``gains``, ``operating_point.p0`` and
+        ``loop.derivative_filter_tc``: the filter the design was made for, the one it
+        chose when it chose it).
     values : mapping
-        The tuner's values (``q0``, ``derivative_filter_tc``).
+        The tuner's values (``q0``; ``derivative_filter_tc`` for a result without a loop).
 
     Returns
     -------
@@ -158,11 +241,13 @@ def controller_values(result: Mapping[str, Any], values: Mapping[str, Any]) -> d
         kp, ki, kd, p_ff, q_ref, derivative_filter_tc.
     """
     gains = result["gains"]
+    loop = result.get("loop") or {}
     return {
         "kp": float(gains["Kp"]),
         "ki": float(gains["Ki"]),
         "kd": float(gains["Kd"]),
         "p_ff": float(result["operating_point"]["p0"]),
         "q_ref": float(values["q0"]),
-        "derivative_filter_tc": float(values["derivative_filter_tc"]),
+        "derivative_filter_tc": float(loop.get("derivative_filter_tc",
+                                               values["derivative_filter_tc"])),
     }

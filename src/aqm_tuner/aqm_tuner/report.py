@@ -34,10 +34,47 @@ def design_rows(d: Mapping[str, Any]) -> list[tuple[str, str]]:
         ("certificate", f"spectral abscissa {d['spectral_abscissa']:.6g} 1/s, "
                         f"Nyquist count {int(d['unstable_roots'])} unstable roots: "
                         + ("STABLE" if d["stable"] else "NOT STABLE")),
-        ("margins", f"gain {fmt(m['gain_margin'], '.4g')} ({fmt(m['gain_margin_db'], '.3g')} dB)   "
-                    f"phase {fmt(m['phase_margin'], '.4g')} deg   "
-                    f"delay {fmt(m['delay_margin'], '.4g')} s"),
-    ] + _decay_rows(d)
+        ("margins", _margins_text(m)),
+    ] + _plant_rows(d) + _decay_rows(d)
+
+
+def _margins_text(m: Mapping[str, Any]) -> str:
+    return (f"gain {fmt(m['gain_margin'], '.4g')} ({fmt(m['gain_margin_db'], '.3g')} dB)   "
+            f"phase {fmt(m['phase_margin'], '.4g')} deg   delay {fmt(m['delay_margin'], '.4g')} s")
+
+
+def _plant_rows(d: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """The calibration, the noise term, the filter chosen and the fluid model's certificate
+    (rows only where the design has them)."""
+    rows = []
+    cal = d.get("calibration") or {}
+    if cal.get("calibrated"):
+        rows.append(("calibration", f"gain factor {fmt(cal['gain_factor'], '.6g')} (K = "
+                                    f"{fmt(cal.get('K'), '.6g')})   extra delay "
+                                    f"{fmt(cal['extra_delay'], '.6g')} s: certified on this model"))
+    noise = d.get("noise_rms")
+    if isinstance(noise, (int, float)) and noise > 0:
+        rows.append(("cost", f"{fmt(d['cost'], '.8g')} = Psi + noise term "
+                             f"{fmt(d['noise_term'], '.5g')} (noise {fmt(noise, 'g')} packets rms, "
+                             f"weight {fmt(d.get('noise_weight'), 'g')}): p rms from the noise "
+                             f"{fmt(d['p_noise_rms'], '.4g')}"))
+    gain = d.get("noise_gain")
+    if isinstance(gain, (int, float)) and gain == gain:
+        rows.append(("noise gain", f"{fmt(gain, '.5g')} /packet: rms of p per packet rms of white "
+                                   "queue-sample noise (H2 norm of C S over the band)"))
+    filt = d.get("derivative_filter")
+    if isinstance(filt, Mapping):
+        rng = filt.get("range") or [None, None]
+        rows.append(("derivative filter", f"Tf = {fmt(filt.get('chosen'), '.5g')} s chosen in "
+                                          f"[{fmt(rng[0], 'g')}, {fmt(rng[1], 'g')}] s "
+                                          f"({filt.get('designs')} designs)"))
+    fl = d.get("fluid")
+    if isinstance(fl, Mapping):
+        rows.append(("fluid model", f"Psi {fmt(fl['psi'], '.6g')}   spectral abscissa "
+                                    f"{fmt(fl['spectral_abscissa'], '.6g')} 1/s: "
+                                    + ("STABLE" if fl["stable"] else "NOT STABLE")
+                                    + "   " + _margins_text(fl["margins"])))
+    return rows
 
 
 def _decay_rows(d: Mapping[str, Any]) -> list[tuple[str, str]]:
