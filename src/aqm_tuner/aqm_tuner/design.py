@@ -540,8 +540,8 @@ def design(N=None, C=None, Tp=None, q0=None, *, plant: LoopModel | None = None,
         characteristic root left of Re s = -sigma (0: over all stabilising
         gains).  Must be below the network's ``max_decay``.
     noise_rms : float
-        rms of the white noise of the queue samples [packets, at the sample period]
-        the cost prices (0: the paper's cost); needs a digital loop.
+        rms of the queue samples' sample-to-sample jumps [packets, at the sample period]
+        the cost prices (:mod:`aqm_tuner.noise`; 0: the paper's cost); needs a digital loop.
     noise_weight : float
         Weight of the noise term (default :data:`aqm_tuner.noise.NOISE_WEIGHT`).
     derivative_filter_range : (lo, hi) [s], optional

@@ -1,22 +1,28 @@
-"""The noise-aware term of the cost: what the controller does with noise on the queue samples.
+"""The noise-aware term of the cost: what the controller does with the noise of the queue samples.
 
-The controller reads q + n, n the measurement noise of the queue samples (packet-level
-burstiness, flow churn).  With ``dp = C (dq + n)`` and ``dq = -P dp`` the noise reaches
-the marking probability through the control sensitivity::
+The controller reads q + n, n the part of the queue samples it cannot and should not
+follow (packet-level burstiness, flow churn).  With ``dp = C (dq + n)`` and ``dq = -P dp``
+the noise reaches the marking probability through the control sensitivity::
 
     dp = C S n,    C S = C / (1 + L).
 
-For n white at the sample period T with rms ``noise_rms`` [packets] (the variance of one
-sample; its two-sided spectral density is noise_rms^2 T on [-pi/T, pi/T]), the variance
-of p it causes is the H2 norm of C S over the digital loop's band::
+The noise model is the one measured on the packet plant (docs/tuning.md, section 16): the
+sample-to-sample jumps e_k = n_k - n_{k-1} of the queue are white with rms ``noise_rms``
+[packets] (their lag-1 autocorrelation is 0.07-0.19) and the noise they add up to
+decorrelates over a round trip: n_k = a n_{k-1} + e_k, a = exp(-T / R0).  Its spectrum is
+noise_rms^2 T / |1 - a z^-1|^2 (z = e^{jwT}), so the variance of p it causes is::
 
-    sigma_p^2 = noise_rms^2 (T / pi) int_0^{pi/T} |C(jw) S(jw)|^2 dw.
+    sigma_p^2 = noise_rms^2 (T / pi) int_0^{pi/T} |C(jw) S(jw)|^2 / |1 - a e^{-jwT}|^2 dw.
 
-The p it causes is clipped at p_min = 0, which lies p0 below the operating point: with a
-Gaussian sigma_p the output sits on that bound in a fraction Phi(-p0 / sigma_p) of the
-samples, and each such sample is lost for the loop (and, with an anti-windup that judges
-the whole output, for the integral).  The term added to the paper's cost is therefore
-the noise-driven spread of p relative to that distance::
+(A noise white on the samples themselves, a = 0, predicts 3 to 20 times less noise
+through a filtered derivative than the packet plant shows; this model is within a factor
+0.6-1.7 of it for Tf up to 1 s on the robustness scenario.)
+
+The p the noise causes is clipped at p_min = 0, which lies p0 below the operating point:
+with a Gaussian sigma_p the output sits on that bound in a fraction Phi(-p0 / sigma_p) of
+the samples, and each such sample is lost for the loop (and, with an anti-windup that
+judges the whole output, for the integral).  The term added to the paper's cost is
+therefore the noise-driven spread of p relative to that distance::
 
     nu = noise_weight (sigma_p / p0)^2,      J = Psi + nu,
 
@@ -26,14 +32,14 @@ description's gain, :attr:`aqm_tuner.linear_model.LoopModel.K`), so::
 
     nu(x) = noise_weight noise_rms^2 / (K p0)^2 * sum_i q_i |K_C(w_i)|^2 / |1 + L(w_i)|^2
 
-with fixed quadrature weights q_i (the trapezoidal rule times T/pi on a grid of the band
-that does not depend on the gains): nu is an exactly smooth function of the gains, with
-the gradient and Hessian below, and is added to every peak of Psi in the minimax
-(:class:`NoiseAwareEvaluator`): minimising max_k f_k + nu is minimising J.
+with fixed quadrature weights q_i (the trapezoidal rule times T/pi times the noise
+spectrum's shape 1 / |1 - a e^{-jw_i T}|^2, on a grid of the band that does not depend on
+the gains): nu is an exactly smooth function of the gains, with the gradient and Hessian
+below, and is added to every peak of Psi in the minimax (:class:`NoiseAwareEvaluator`):
+minimising max_k f_k + nu is minimising J.
 
-A continuous loop (T = 0) has no band: its noise is not white at a sample period and the
-unfiltered derivative's |C| does not fall off, so the term needs a digital loop.
-docs/tuning.md, section 16, has the derivation and the measurements.  Pure numpy.
+A continuous loop (T = 0) has no band and no sample period for the noise, so the term
+needs a digital loop.  Pure numpy.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ from .freq import frequency_grid
 from .linear_model import LoopModel
 
 __all__ = ["NOISE_RMS_MAX", "NOISE_WEIGHT", "NOISE_WEIGHT_MAX", "NoiseTerm", "NoiseAwareEvaluator",
-           "check_noise", "band_quadrature", "saturation_fraction"]
+           "check_noise", "band_quadrature", "noise_pole", "noise_shape", "saturation_fraction"]
 
 #: the default weight of the noise term (the ``packet`` profile's; docs/tuning.md, section 16)
 NOISE_WEIGHT = 1.0
@@ -66,7 +72,7 @@ def check_noise(model: LoopModel, noise_rms, noise_weight) -> tuple[float, float
     """
     out = []
     for name, value, hi, what in (("noise_rms", noise_rms, NOISE_RMS_MAX,
-                                   " packets rms of the queue samples at the sample period"),
+                                   " packets rms of the queue samples' jumps at the sample period"),
                                   ("noise_weight", noise_weight, NOISE_WEIGHT_MAX, "")):
         try:
             x = float(value)
@@ -78,18 +84,32 @@ def check_noise(model: LoopModel, noise_rms, noise_weight) -> tuple[float, float
         out.append(x)
     if out[0] > 0 and not model.sample_period > 0:
         raise ValueError(f"noise_rms = {noise_rms!r} needs a digital loop: sample_period must be "
-                         f"> 0 (the noise is white at the sample period; the continuous PID has "
-                         f"no band to integrate over)")
+                         f"> 0 (the noise is that of the queue samples; the continuous PID has "
+                         f"no sample period and no band to integrate over)")
     return out[0], out[1]
 
 
+def noise_pole(model: LoopModel) -> float:
+    """a = exp(-T / R0): the noise model's correlation from one sample to the next."""
+    return math.exp(-model.sample_period / model.op.R0)
+
+
+def noise_shape(model: LoopModel, omega) -> np.ndarray:
+    """1 / |1 - a e^{-jwT}|^2: the noise spectrum per unit of noise_rms^2 T."""
+    w = np.asarray(omega, dtype=float)
+    z = np.exp(-1j * w * model.sample_period)
+    return 1.0 / np.abs(1.0 - noise_pole(model) * z) ** 2
+
+
 def band_quadrature(model: LoopModel, per_period: int = 16, n_log: int = 40):
-    """A grid of the digital band (0, pi/T] and the weights of (T/pi) int_0^{pi/T} . dw.
+    """A grid of the digital band (0, pi/T] and the weights of (T/pi) int_0^{pi/T} . / |1 - a
+    e^{-jwT}|^2 dw (the noise spectrum's shape included).
 
     The grid resolves the loop delay's rotation (``per_period`` points per 2 pi / (R0 + tau),
-    :func:`aqm_tuner.freq.frequency_grid`) and ends at pi/T; the weights are the
-    trapezoidal rule's times T/pi (the interval below the grid's first point, 1e-6 / (R0 +
-    tau), is left out: its share is below 1e-6 of the band's).
+    :func:`aqm_tuner.freq.frequency_grid`) and the noise spectrum's corner (``2 n_log``
+    geometric points over [0.1, 30] / R0) and ends at pi/T; the weights are the trapezoidal
+    rule's times T/pi times the shape (the interval below the grid's first point, 1e-6 /
+    (R0 + tau), is left out).
 
     Returns
     -------
@@ -98,13 +118,16 @@ def band_quadrature(model: LoopModel, per_period: int = 16, n_log: int = 40):
     T = model.sample_period
     end = math.pi / T
     w = frequency_grid(model, end, per_period=per_period, n_log=n_log)
-    if w[-1] < end:
-        w = np.append(w, end)
+    # and the noise spectrum's corner at 1/R0 (a Lorentzian in w: geometric points across it)
+    R0 = model.op.R0
+    corner = np.geomspace(0.1 / R0, min(30.0 / R0, end), 2 * n_log)
+    w = np.unique(np.concatenate([w, corner, [end]]))
+    w = w[w <= end]
     d = np.diff(w)
     q = np.zeros_like(w)
     q[:-1] += 0.5 * d
     q[1:] += 0.5 * d
-    return w, q * (T / math.pi)
+    return w, q * (T / math.pi) * noise_shape(model, w)
 
 
 def saturation_fraction(p0: float, sigma_p: float) -> float:
@@ -124,8 +147,8 @@ class NoiseTerm:
     model : LoopModel
         A digital loop.
     noise_rms : float
-        rms of the white queue-sample noise [packets] (0: the term is 0, the noise gain
-        is still computed).
+        rms of the queue samples' jumps [packets] (0: the term is 0, the noise gain is
+        still computed).
     noise_weight : float
         The term's weight (dimensionless).
     omega, weights : ndarray
@@ -177,22 +200,24 @@ class NoiseTerm:
         return kc, L
 
     def integrand(self, x, omega) -> np.ndarray:
-        """|C(jw) S(jw)|^2 [1/packet^2] at gains x = (r0, r1, r2) and frequencies omega [rad/s]
-        (the term's integrand before T/pi and the scale; C = K_C / K)."""
+        """|C(jw) S(jw)|^2 / |1 - a e^{-jwT}|^2 [1/packet^2] at gains x = (r0, r1, r2) and
+        frequencies omega [rad/s] (sigma_p^2 = noise_rms^2 T/pi times its integral over the
+        band; C = K_C / K)."""
         m = self.model
         w = np.asarray(omega, dtype=float)
         kc = m.controller(w, *x)
         L = m.lhat(w) * kc
-        return np.abs(kc / (1.0 + L)) ** 2 / m.K ** 2
+        return np.abs(kc / (1.0 + L)) ** 2 / m.K ** 2 * noise_shape(m, w)
 
     def h2(self, X) -> np.ndarray:
-        """(T/pi) int |K_C S|^2 dw for each row (r0, r1, r2) of X (dimensionless)."""
+        """(T/pi) int |K_C S|^2 / |1 - a e^{-jwT}|^2 dw for each row (r0, r1, r2) of X."""
         kc, L = self._parts(X)
         g = (kc.real ** 2 + kc.imag ** 2) / ((1.0 + L.real) ** 2 + L.imag ** 2)
         return g @ self.weights
 
     def gain(self, x) -> float:
-        """rms of p per packet rms of white queue-sample noise [1/packet]: the H2 norm of C S."""
+        """rms of p per packet rms of the queue samples' jumps [1/packet]: the H2 norm of C S
+        weighted by the noise spectrum's shape."""
         return math.sqrt(float(self.h2(x)[0])) / self.model.K
 
     def value(self, x) -> float:

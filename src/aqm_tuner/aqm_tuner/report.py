@@ -60,8 +60,8 @@ def _plant_rows(d: Mapping[str, Any]) -> list[tuple[str, str]]:
                              f"{fmt(d['p_noise_rms'], '.4g')}"))
     gain = d.get("noise_gain")
     if isinstance(gain, (int, float)) and gain == gain:
-        rows.append(("noise gain", f"{fmt(gain, '.5g')} /packet: rms of p per packet rms of white "
-                                   "queue-sample noise (H2 norm of C S over the band)"))
+        rows.append(("noise gain", f"{fmt(gain, '.5g')} /packet: rms of p per packet rms of the "
+                                   "queue samples' jumps (H2 norm of C S over the band)"))
     filt = d.get("derivative_filter")
     if isinstance(filt, Mapping):
         rng = filt.get("range") or [None, None]

@@ -61,7 +61,7 @@ class Certificate:
         ``decay_roots`` is 0 and the spectral abscissa is <= -decay.
     noise_gain : float
         The H2 norm of C S over the digital band [1/packet]: the rms of p per packet
-        rms of white queue-sample noise (:mod:`aqm_tuner.noise`); nan for a
+        rms of the queue samples' jumps (:mod:`aqm_tuner.noise`); nan for a
         continuous loop.
     noise_rms : float
         The queue-sample noise the cost priced [packets rms at the sample period]

@@ -19,8 +19,9 @@ X = (1.02, 4.18, 4.30)                       # a stable point of that loop (r0, 
 
 def test_noise_term_at_the_nyquist_frequency_by_hand():
     """At w = pi/T, z = -1: I = T/2, Dd = 2/(T + 2 Tf), both real, so
-    C = Kp + Ki T/2 + 2 Kd/(T + 2 Tf), and |C S|^2 = C^2 / |1 + L|^2 with
-    L = kappa K e^{-j w (R0 + T/2)} C / D(jw), D = 2 - b w^2 + j a w + j R0 w e^{-j R0 w}."""
+    C = Kp + Ki T/2 + 2 Kd/(T + 2 Tf), |C S|^2 = C^2 / |1 + L|^2 with
+    L = kappa K e^{-j w (R0 + T/2)} C / D(jw), D = 2 - b w^2 + j a w + j R0 w e^{-j R0 w},
+    and the noise spectrum's shape 1 / |1 - e^{-T/R0} z^-1|^2 = 1 / (1 + e^{-T/R0})^2."""
     T, Tf, kappa = 0.01, 0.05, 1.3
     m = loop_model(*NET, **LOOP, gain_factor=kappa)
     N, C, Tp, q0 = NET
@@ -34,15 +35,16 @@ def test_noise_term_at_the_nyquist_frequency_by_hand():
     Cw = kp + ki * T / 2 + 2 * kd / (T + 2 * Tf)
     D = 2 - b * w * w + 1j * a * w + 1j * R0 * w * cmath.exp(-1j * R0 * w)
     L = kappa * K * cmath.exp(-1j * w * (R0 + T / 2)) * Cw / D
-    want = Cw ** 2 / abs(1 + L) ** 2
+    want = Cw ** 2 / abs(1 + L) ** 2 / (1 + math.exp(-T / R0)) ** 2
     nt = NoiseTerm.of(m, 8.2, 1.0)
     assert nt.integrand(X, [w])[0] == pytest.approx(want, rel=1e-12)
     assert nt.omega[-1] == w                 # the band's end is on the grid
 
 
 def test_noise_term_is_the_h2_norm_of_the_control_sensitivity():
-    """nu = weight (noise_rms sigma / p0)^2 with sigma^2 = (T/pi) int_0^{pi/T} |C S|^2 dw, the
-    integral by adaptive quadrature (scipy) of the integrand above."""
+    """nu = weight (noise_rms sigma / p0)^2 with sigma^2 = (T/pi) int_0^{pi/T} |C S|^2 /
+    |1 - a e^{-jwT}|^2 dw (a = e^{-T/R0}), the integral by adaptive quadrature (scipy) of the
+    integrand above."""
     from scipy.integrate import quad
 
     m = loop_model(*NET, **LOOP)
@@ -51,8 +53,9 @@ def test_noise_term_is_the_h2_norm_of_the_control_sensitivity():
     val, _ = quad(lambda w: float(nt.integrand(X, [w])[0]), 0.0, math.pi / T, limit=2000,
                   epsabs=0.0, epsrel=1e-10)
     gain = math.sqrt(val * T / math.pi)
-    assert nt.gain(X) == pytest.approx(gain, rel=1e-5)
-    assert nt.value(X) == pytest.approx(2.0 * (8.2 * gain / m.op.p0) ** 2, rel=1e-5)
+    # the band's trapezoidal rule to 1e-4 (measured 2e-5 here)
+    assert nt.gain(X) == pytest.approx(gain, rel=1e-4)
+    assert nt.value(X) == pytest.approx(2.0 * (8.2 * gain / m.op.p0) ** 2, rel=2e-4)
     # its gradient and Hessian (used by the minimax) against central differences
     v, g, H = nt.derivatives(np.array(X))
     for i in range(3):
