@@ -121,6 +121,7 @@ def choose_filter(design_at: Callable, lo: float, hi: float, *, previous_tf: flo
     done: dict[float, object] = {}
 
     def run(tf: float, start):
+        tf = min(max(tf, lo), hi)             # exp(log(hi)) may round beyond hi
         res = design_at(tf, start)
         cost = float(res.cost) if res is not None else math.inf
         trials.append((tf, cost))
