@@ -7,13 +7,14 @@ runs, for each controller, the closed loop of ``aqm compare``'s loop cell (the c
 config, the plant ``--model``, default packet) for every seed and prints the mean over the
 seeds of the metrics after the transient (t >= ``--transient``): q p5/p50/p95, the ISE after
 the transient (the integral of (q - q0)^2 over t >= transient [packets^2 s]), the share of
-samples with p = 0, the mean p, utilisation, drops and timeouts over the run.  The
+samples with p = 0, the mean p, utilisation (as the plant reports it), drops and timeouts
+over the run.  The
 controllers are ``aqm compare``'s entries (``--entries``: their design cells, as compare
 builds them) and ``profile``: the ``packet`` profile's design (aqm_tuner.profiles) for
 ``--profile-network`` (default the case's tuner network) with the given calibration and noise
 level, and the profile's anti-windup (``--anti-windup`` overrides it).  ``--hold`` sets the
 robustness scenario's ``robust_resample_period`` [s].  Finished runs are cached in
-``results/eval-cache`` (keyed by the run's values).
+``results/eval/cache`` (keyed by the run's values).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-CACHE = Path("results/eval-cache")
+CACHE = Path("results/eval/cache")
 
 
 def case_values(case: str):
@@ -91,10 +92,11 @@ def run(case: str, ctl: dict, seed: int, model: str, hold, transient: float) -> 
         plant["robust_resample_period"] = float(hold)
     controller = {**v[CONTROLLER_NODE], **ctl}
     key = hashlib.sha1(json.dumps([case, plant, controller, transient], sort_keys=True,
-                                  default=str).encode()).hexdigest()[:20]
+                                  default=str).encode()).hexdigest()[:16]
     f = CACHE / f"{key}.json"
     if f.exists():
-        return json.loads(f.read_text())
+        d = json.loads(f.read_text())
+        return d.get("metrics", d)
     cfg = load_stack_config(None, {PLANT_NODE: plant, CONTROLLER_NODE: controller,
                                    TUNER_NODE: v[TUNER_NODE]})
     m = metrics(plant_loop(cfg.plant, cfg.controller), float(controller["q_ref"]), transient)
