@@ -250,6 +250,8 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
     ({"N": 2000.0, "C": 250.0, "Tp": 0.3}, "no TCP equilibrium"),
     ({"coefficients": "exact"}, "one of 'derived', 'paper'"),
     ({"N": 1e308}, "N = 1e+308"),
+    ({"gain_factor": 0.0}, "gain_factor = 0.0 is out of range: must be in [0.1, 10]"),
+    ({"noise_rms": 5.0, "sample_period": 0.0}, "noise_rms = 5.0 needs a digital loop"),
 ])
 def test_refused_start_up(ros_env, tmp_path, params, text):
     tuner = start_node("aqm_tuner", ros_env, tmp_path, params=params)

@@ -1,6 +1,6 @@
 """The aqm_tuner node with the noise-aware design (issue 16): the calibration, the noise term and
 the derivative filter chosen by the design; the filter it chose is pushed; refusals name the value
-and the range."""
+and the range (the refused start-ups are in test_tuner_node.py)."""
 
 import pytest
 
@@ -60,16 +60,3 @@ def test_the_filter_chosen_is_pushed_and_bad_values_are_refused(ros_env, tmp_pat
             rc = tuner.stop()
     assert rc == 0, tuner.output()
     assert "Traceback" not in tuner.output()
-
-
-@pytest.mark.parametrize("params, text", [
-    ({"gain_factor": 0.0}, "gain_factor = 0.0 is out of range: must be in [0.1, 10]"),
-    ({"noise_rms": 5.0, "sample_period": 0.0}, "noise_rms = 5.0 needs a digital loop"),
-])
-def test_refused_start_up(ros_env, tmp_path, params, text):
-    tuner = start_node("aqm_tuner", ros_env, tmp_path, params=params)
-    assert tuner.wait(START) == 2
-    out = tuner.output()
-    last = out.strip().splitlines()[-1]
-    assert last.startswith("error: ") and text in last, out
-    assert "Traceback" not in out, out
