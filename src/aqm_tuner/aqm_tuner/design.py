@@ -34,7 +34,7 @@ from dataclasses import replace
 import numpy as np
 
 from .cost import DEFAULT_W1, DEFAULT_W2, PsiEvaluator, Weights, weights as make_weights
-from .decay import MaxDecay, max_decay, shifted_counts
+from .decay import max_decay, shifted_counts
 from .decay_design import (POLISH_MARGIN, NetworkDecay, check_decay, decay_start_points,
                            joint_constraints, other_networks, unreachable_decay_reason)
 from .filter_search import check_filter_range, choose_filter

@@ -6,7 +6,7 @@ the noise reaches the marking probability through the control sensitivity::
 
     dp = C S n,    C S = C / (1 + L).
 
-The noise model is the one measured on the packet plant (docs/tuning.md, section 16): the
+The noise model is the one measured on the packet plant (docs/tuning.md, section 6): the
 sample-to-sample jumps e_k = n_k - n_{k-1} of the queue are white with rms ``noise_rms``
 [packets] (their lag-1 autocorrelation is 0.07-0.19) and the noise they add up to
 decorrelates over a round trip: n_k = a n_{k-1} + e_k, a = exp(-T / R0).  Its spectrum is
@@ -56,7 +56,7 @@ from .linear_model import LoopModel
 __all__ = ["NOISE_RMS_MAX", "NOISE_WEIGHT", "NOISE_WEIGHT_MAX", "NoiseTerm", "NoiseAwareEvaluator",
            "check_noise", "band_quadrature", "noise_pole", "noise_shape", "saturation_fraction"]
 
-#: the default weight of the noise term (the ``packet`` profile's; docs/tuning.md, section 16)
+#: the default weight of the noise term (the ``packet`` profile's; docs/tuning.md, section 9)
 NOISE_WEIGHT = 1.0
 #: largest accepted noise level [packets rms at the sample period]
 NOISE_RMS_MAX = 1000.0

@@ -76,7 +76,7 @@ TUNER_PARAMS = [
               "fluid model; the loop delay sample_period/2 + latency + extra_delay is bounded by "
               "the design domain)", "s", min=0.0, max=_D.extra_delay_max),
     ParamSpec("noise_rms", 0.0, "rms of the queue samples' sample-to-sample jumps that the cost "
-              "prices (noise-aware term noise_weight (sigma_p/p0)^2, docs/tuning.md section 16; "
+              "prices (noise-aware term noise_weight (sigma_p/p0)^2, docs/tuning.md section 6; "
               "0: the paper's cost; needs sample_period > 0)", "packets", min=0.0,
               max=NOISE_RMS_MAX),
     ParamSpec("noise_weight", NOISE_WEIGHT, "weight of the cost's noise-aware term", "",

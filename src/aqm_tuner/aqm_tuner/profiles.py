@@ -9,7 +9,7 @@ file can set the same values for the nodes.  Pure Python.
     The paper's method: the fluid plant, the paper's cost Psi, a fixed derivative filter.
     The certified optimum of docs/tuning.md; the default of the tuner node.
 ``packet``
-    The design for real TCP (the packet-level plant, docs/tuning.md section 16): the plant's
+    The design for real TCP (the packet-level plant, docs/tuning.md section 9): the plant's
     gain calibrated (``gain_factor``; until a calibration file gives the measured value,
     the mean of the three equilibria measured on the packet plant, docs/validation.md),
     the cost pricing the queue-sample noise (``noise_rms``, ``noise_weight``), the
@@ -57,10 +57,11 @@ class Profile:
 #: equilibria measured under the PID on the packet plant, p0 / p at q0 = 1.40 (40, 250, 0.3),
 #: 1.25 (50, 300, 0.2) and 1.38 (60, 3750, 0.2) (docs/validation.md)
 PACKET_GAIN_FACTOR = 1.34
-#: the queue-sample noise [packets rms at the 10 ms sample period] until a calibration gives
-#: it (docs/tuning.md, section 16)
-PACKET_NOISE_RMS = 8.2
-#: the weight of the noise term (docs/tuning.md, section 16: chosen on the packet plant)
+#: the rms of the queue samples' jumps [packets, 10 ms samples] until a calibration gives it:
+#: a constant network on the packet plant (0.89 on the paper's example; 8.2 in the robustness
+#: scenario with its 0.1 s hold: docs/tuning.md, sections 6 and 9)
+PACKET_NOISE_RMS = 0.89
+#: the weight of the noise term (docs/tuning.md, section 9: chosen on the packet plant)
 PACKET_NOISE_WEIGHT = 1.0
 #: the range the design chooses the derivative filter in [s]
 PACKET_FILTER_RANGE = (0.01, 1.0)
