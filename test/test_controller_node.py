@@ -207,6 +207,30 @@ def test_atomic_gain_change_lands_on_one_sample(ros_env, tmp_path):
         assert (state["kp"], state["ki"], state["kd"]) == tuple(new.values())
 
 
+def test_a_push_of_new_gains_is_bumpless_on_the_node(ros_env, tmp_path):
+    """Issue 17: a retune's push (kp, ki, kd and the feed-forward p_ff in one atomic set, as
+    the tuner sends it; a `ros2 param set` takes the same path) moves p by the step the new
+    gains imply, not by the change of p_ff (+0.30 here; the issue measured +0.305)."""
+    params = dict(ACTIVE)
+    new = {"kp": 3.845e-3, "ki": 1.48e-3, "kd": 2.091e-3, "p_ff": 0.35}
+    samples = [(T0_NS + k * PERIOD_NS, 104.0 + 0.5 * math.sin(k / 7.0)) for k in range(80)]
+    want, _ = pure(params, samples, {40: new})
+    with controller(ros_env, tmp_path, params) as (probe, loop, node):
+        loop.exchange(samples[:40], node)
+        res = probe.set_parameters(NODE, new, atomically=True)
+        assert res[0].successful, res[0].reason
+        loop.exchange(samples[40:], node)
+        got = [p for _, p in loop.marks]
+    assert got == want                                     # the pure law, bit for bit
+    # the new gains' step from sample 39 to 40: Kp' de + Ki' T e + Kd' dd (d: the filtered rate)
+    _, before = pure(params, samples[:40])
+    _, after = pure(params, samples[:41], {40: new})
+    e0, e1, d0, d1 = before.e, after.e, before.d, after.d
+    step = new["kp"] * (e1 - e0) + new["ki"] * 0.01 * e1 + new["kd"] * (d1 - d0)
+    assert got[40] - got[39] == pytest.approx(step, rel=1e-9)
+    assert abs(got[40] - got[39]) < 0.01 < new["p_ff"] - params["p_ff"]
+
+
 def test_refused_sets_keep_the_old_gains(ros_env, tmp_path):
     params = dict(ACTIVE)
     samples = queue_samples(60)

@@ -332,9 +332,9 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
 
     # 8. and the loop is still regulated: within 5 % of q0 after the strays, the retune, the
     #    tuner's restart and the 50 retunes (before the stall), and at the end of the restarted
-    #    plant's run. (After the controller's restart the re-push of the tuner's gains steps p
-    #    by the change of p_ff, 0 -> 0.125: q dipped to 63 in one run; bumpless gain changes
-    #    are issue 17's.)
+    #    plant's run. (After the controller's restart the re-push of the tuner's gains once
+    #    stepped p by the change of p_ff, 0 -> 0.125, and q dipped to 63; since issue 17 a gain
+    #    change re-bases the integral and p stays continuous.)
     for rows, t_end in ((tel[0], 27.0), (tel[1], second)):
         t, q = column(rows, "t"), column(rows, "q")
         last = (t >= t_end - 6.0) & (t < t_end)

@@ -58,18 +58,23 @@ control_toolbox's conditional rule is ``error * command <= 0``; that assumes
 limits symmetric about 0, ours are [0, 1], so we test the side of the
 saturation instead.
 
-Bumpless changes.  A parameter set (several gains at once, atomically) takes
-effect on the next sample, which then computes with the new values, the
-stored integral term u_I[k-1] and the stored filter state d_{k-1}.  So that
-sample's p is exactly what the new gains *imply*::
+Bumpless changes (issue 17).  A parameter set (several gains at once, atomically)
+takes effect on the next sample.  When it changes Kp, Kd or p_ff after a sample,
+the stored integral term is re-initialised at the switch so that the new gains,
+applied to the last sample's error e_{k-1} and filtered rate d_{k-1}, give the
+same unsaturated output that sample had::
 
-    p = clamp(p_ff' + Kp' e_k + i_lim'(u_I[k-1] + Ki' T_k e_k) + Kd' d_k)
+    u_I[k-1]' = i_lim'(u_I[k-1] + (p_ff - p_ff') + (Kp - Kp') e_{k-1} + (Kd - Kd') d_{k-1})
 
-(primes: the new values; e_k with the new q_ref; before anti-windup).  Ki
-multiplies only new increments, never the past; changing Kd rescales only the
-current filtered rate; a q_ref change acts through Kp e_k and the new
-increment (and, with ``derivative_on = 'error'``, through the derivative of
-the error sequence, which is what that mode means).  No term is re-based.
+(primes: the new values).  The next sample then moves p by what the new gains
+imply for the step from k-1 to k, ``Kp' (e_k - e_{k-1}) + Ki' T_k e_k + Kd' (d_k -
+d_{k-1})`` (before the limits), not by the change of the feed-forward or of Kp e:
+p is continuous within the integral limits.  Ki multiplies only new increments
+(the integral is stored as its term), so a Ki change needs no re-basing; a q_ref
+change is not re-based (a set-point step moves p through Kp' e_k and the new
+increment, and with ``derivative_on = 'error'`` through the derivative of the
+error sequence: that is the control action it asks for).  Before the first
+sample (or after a reset) there is nothing to keep continuous.
 
 First sample, gaps, resets (see :mod:`aqm_pid_controller.law`): a sample
 without a preceding interval sets y_{k-1} = y_k and d = 0 (no derivative
@@ -150,6 +155,18 @@ class PID(Law):
 
     def _initial_p(self) -> float:
         return self.clip(self.p_ff)
+
+    def set_params(self, changed) -> None:
+        """:meth:`Law.set_params`, then the bumpless re-initialisation of the integral term
+        (the module docstring): a change of Kp, Kd or p_ff leaves the last sample's
+        unsaturated output as it was, so p is continuous at the switch."""
+        p_ff, kp, kd = self.p_ff, self.kp, self.kd
+        super().set_params(changed)
+        if self._t_prev is None or self._takeover is not None or (
+                p_ff == self.p_ff and kp == self.kp and kd == self.kd):
+            return              # no sample yet (or a take-over pending), or no such change
+        delta = (p_ff - self.p_ff) + (kp - self.kp) * self.e + (kd - self.kd) * self.d
+        self.u_i = self._i_lim(self.u_i + delta)
 
     def _i_lim(self, x: float) -> float:
         return clamp(x, self.i_min, self.i_max)

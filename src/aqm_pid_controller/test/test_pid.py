@@ -252,20 +252,62 @@ def test_defaults_keep_the_integral_term_working():
 
 
 # ------------------------------------------------------------------ bumpless
-def test_gain_change_gives_exactly_the_implied_output():
+def test_gain_change_rebases_the_integral_so_that_p_moves_by_the_implied_step():
+    """Issue 17: a change of Kp, Kd and p_ff re-initialises the integral term so that the
+    new gains give the last sample's unsaturated output again; the next p is that output
+    plus the step the new gains imply (not the jump of p_ff or of Kp e)."""
     kw = dict(kp=3.845e-3, ki=1.48e-3, kd=2.091e-3, derivative_filter_tc=0.05, q_ref=100.0,
               p_ff=0.2)
     law = make_law(kw)
     t, q = _warm(law)
-    u_i, d, q_prev = law.u_i, law.d, law.q
-    new = dict(kp=1.2e-3, ki=1.0e-3, kd=2.0e-4)
+    u_i, d, q_prev, e_prev, p_prev = law.u_i, law.d, law.q, law.e, law.p
+    new = dict(kp=1.2e-3, ki=1.0e-3, kd=2.0e-4, p_ff=0.3)
     law.set_params(new)
+    u_i_new = u_i + (0.2 - 0.3) + (kw["kp"] - new["kp"]) * e_prev + (kw["kd"] - new["kd"]) * d
+    assert law.u_i == pytest.approx(u_i_new, rel=1e-14)
+    # the new gains at the last sample's state: the same output that sample gave
+    assert 0.3 + new["kp"] * e_prev + law.u_i + new["kd"] * d == pytest.approx(p_prev, rel=1e-13)
     p = law.update(t, q)
     T, tf, e = 0.01, 0.05, q - 100.0
     d_k = (tf * d + (q - q_prev)) / (tf + T)
-    implied = 0.2 + new["kp"] * e + (u_i + new["ki"] * T * e) + new["kd"] * d_k
+    implied = 0.3 + new["kp"] * e + (u_i_new + new["ki"] * T * e) + new["kd"] * d_k
     assert p == pytest.approx(implied, rel=1e-14)
-    assert law.state()["integral"] == pytest.approx(u_i + new["ki"] * T * e, rel=1e-14)
+    step = new["kp"] * (e - e_prev) + new["ki"] * T * e + new["kd"] * (d_k - d)
+    assert p - p_prev == pytest.approx(step, rel=1e-9, abs=1e-15)
+    assert abs(p - p_prev) < 0.02 < 0.1                 # the feed-forward moved by 0.1
+
+
+def test_a_feed_forward_change_alone_leaves_p_continuous():
+    """The issue's jumps (-0.070, +0.070, +0.305: the change of p_ff pushed with new gains)
+    are gone: at a constant queue p after a p_ff change equals p before plus Ki T e."""
+    kw = dict(kp=3.845e-3, ki=1.48e-3, kd=2.091e-3, q_ref=100.0, p_ff=0.1)
+    law = make_law(kw)
+    t, q = _warm(law, q=lambda k: 104.0)
+    p_prev = law.p
+    law.set_params({"p_ff": 0.405})
+    assert law.update(t, q) == pytest.approx(p_prev + 1.48e-3 * 0.01 * 4.0, rel=1e-9)
+
+
+def test_rebasing_respects_the_integral_limits_and_needs_a_sample():
+    kw = dict(kp=2e-3, ki=1e-3, kd=0.0, q_ref=100.0, p_ff=0.1, i_min=-0.05, i_max=0.05)
+    law = make_law(kw)
+    law.set_params({"p_ff": 0.3})            # no sample yet: nothing to keep continuous
+    assert law.u_i == 0.0 and law.update(1.0, 100.0) == 0.3
+    law.set_params({"p_ff": 0.1})            # would need u_I = +0.2: held at i_max
+    assert law.u_i == 0.05
+    assert law.update(1.01, 100.0) == pytest.approx(0.15, rel=1e-12)
+    law.reset()
+    law.set_params({"p_ff": 0.2})            # after a reset: the zero state again
+    assert law.u_i == 0.0
+
+
+def test_a_repeated_set_of_the_same_gains_changes_nothing():
+    kw = dict(kp=3.845e-3, ki=1.48e-3, kd=2.091e-3, q_ref=100.0, p_ff=0.2)
+    a, b = make_law(kw), make_law(kw)
+    t, q = _warm(a)
+    _warm(b)
+    b.set_params({"kp": 3.845e-3, "ki": 1.48e-3, "kd": 2.091e-3, "p_ff": 0.2, "q_ref": 100.0})
+    assert b.u_i == a.u_i and b.update(t, q) == a.update(t, q)
 
 
 def test_changing_ki_does_not_rescale_the_past():
