@@ -116,12 +116,15 @@ class FlowModel(QueueModel):
                  W_max: float = 1000.0, Tp_spread: float = 0.0,
                  rng: np.random.Generator | None = None, once_per_rtt: bool = False,
                  whole_packets: bool = False, timeouts: bool = False, red_spacing: bool = False,
-                 min_rto: float = 1.0, drop_above: float = 1.0) -> None:
+                 min_rto: float = 1.0, drop_above: float = 1.0, flows_window: float = 2.0) -> None:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.Tp_spread = float(Tp_spread)
         self.once_per_rtt, self.whole_packets = bool(once_per_rtt), bool(whole_packets)
         self.timeouts_on, self.red_spacing = bool(timeouts), bool(red_spacing)
         self.min_rto, self.drop_above = float(min_rto), float(drop_above)
+        self.flows_window = float(flows_window)
+        #: (step, flows) of the run-time decreases of N: flows a router saw until then
+        self._removed: list[tuple[int, int]] = []
         #: the plain model: the original vectorised loop (bit for bit as before the switches)
         self._plain = not (self.once_per_rtt or self.whole_packets or self.timeouts_on or self.red_spacing
                            or self.drop_above < 1.0)
@@ -158,6 +161,8 @@ class FlowModel(QueueModel):
         self.backoff = np.zeros(n, dtype=np.int64)
         #: slow start below it (timeouts: the flows start in slow start)
         self.ssthresh = np.full(n, math.inf if self.timeouts_on else 0.0)
+        #: the step since which a flow waiting for its retransmission timer has sent nothing
+        self.idle_since = np.zeros(n, dtype=np.int64)
 
     @staticmethod
     def flow_count(N: float) -> int:
@@ -209,10 +214,13 @@ class FlowModel(QueueModel):
             self.rto_at = np.concatenate([self.rto_at, np.full(extra, -1, dtype=np.int64)])
             self.backoff = np.concatenate([self.backoff, np.zeros(extra, dtype=np.int64)])
             self.ssthresh = np.concatenate([self.ssthresh, np.zeros(extra)])
+            self.idle_since = np.concatenate([self.idle_since, np.zeros(extra, dtype=np.int64)])
         elif n_new < n:
+            self._removed.append((self.k, n - n_new))
             self.W, self.u, self.E = self.W[:n_new], self.u[:n_new], self.E[:n_new]
             self.hold, self.rto_at = self.hold[:n_new], self.rto_at[:n_new]
             self.backoff, self.ssthresh = self.backoff[:n_new], self.ssthresh[:n_new]
+            self.idle_since = self.idle_since[:n_new]
             for step, lists in self._pending.items():
                 self._pending[step] = [idx[idx < n_new] for idx in lists]
             for step, flows in self._pending_loss.items():
@@ -237,6 +245,34 @@ class FlowModel(QueueModel):
 
     def mean_window(self) -> float:
         return float(self.W.mean())
+
+    def flows_seen(self, window: float | None = None) -> float:
+        """Flows that sent a packet to the router in the last ``window`` seconds (default
+        ``flows_window``) [flows]: what a router counting 5-tuples sees.  Every flow sends
+        all the time (W >= 1) except one waiting for its retransmission timer, which is not
+        seen once it has waited longer than the window; a flow removed by a decrease of N
+        within the window was seen."""
+        steps = max(1, int(round((self.flows_window if window is None else window) / self.dt)))
+        cut = self.k - steps
+        removed = self._removed
+        while removed and removed[0][0] <= cut:
+            removed.pop(0)
+        n = self.n + sum(c for _, c in removed)
+        if self.timeouts_on:
+            n -= int(np.count_nonzero((self.rto_at >= 0) & (self.idle_since <= cut)))
+        return float(n)
+
+    def propagation_delay(self) -> float:
+        """The round trip without queueing of the packets acknowledged now [s]: the flows'
+        ``Tp_i`` weighted by what each sends (its acks' share), Tp without a spread."""
+        if self.Tp_spread == 0.0:
+            return self.Tp
+        R = self.q / self.C + self.Tp_i
+        if self._clip_R:
+            R = np.maximum(R, R_MIN)
+        x = (self.W if self._plain else self._windows()) / R
+        total = float(x.sum())
+        return float(np.dot(x, self.Tp_i) / total) if total > 0.0 else self.Tp
 
     def telemetry(self) -> dict[str, float]:
         """The keys only the per-flow model has (cumulative counts)."""
@@ -265,8 +301,10 @@ class FlowModel(QueueModel):
         p = self.p
         q, k, df, y = self.q, self.k, self.df, self._y
         arrived, drops, marks = self.arrived, self.drops, self.marks
+        qs = self.q_sum
         served = dt * C
         for _ in range(n):
+            qs += q
             y_ring[k % L] = y
             # marks sent earlier that reach their flows now
             due = pending.pop(k, None)
@@ -314,6 +352,7 @@ class FlowModel(QueueModel):
             k += 1
         self.q, self.k, self.df, self._y = q, k, df, y
         self.arrived, self.drops, self.marks = arrived, drops, marks
+        self.q_sum = qs
 
     # -- the TCP behaviours (any switch on) ------------------------------------------------
     def _drop_probability(self, p: float, df: float) -> float:
@@ -336,6 +375,7 @@ class FlowModel(QueueModel):
                 # no fast retransmit: idle until the timer, counted from the lost packet's send time
                 rto = max(self.min_rto, R_i)
                 self.rto_at[i] = k + max(1, int(round((rto - R_i) / self.dt)))
+                self.idle_since[i] = k
                 self.backoff[i] = 0
                 self.ssthresh[i] = new
                 return
@@ -380,7 +420,9 @@ class FlowModel(QueueModel):
         code = self.marking if self.red_spacing else _INDEPENDENT
         q, k, df = self.q, self.k, self.df
         served = dt * C
+        qs = self.q_sum
         for _ in range(n):
+            qs += q
             y_ring[k % L] = self._y
             R = q * invC + Tp_i
             if self._clip_R:
@@ -461,3 +503,4 @@ class FlowModel(QueueModel):
             self._y += inflow_q - dropped
             k += 1
         self.q, self.k, self.df = q, k, df
+        self.q_sum = qs

@@ -41,6 +41,9 @@ class FluidModel(QueueModel):
             raise ValueError(f"gain_scale = {gain_scale!r} is out of range: must be > 0")
         self.gain_scale = float(gain_scale)
         self.W = float(W_init)
+        #: packets the router marked so far: its p times what it admitted (the router marks
+        #: with p; the flows react to :meth:`p_seen`)
+        self.marks = 0.0
         self._h: list[float] = []
         super().__init__(N=N, C=C, Tp=Tp, buffer=buffer, dt=dt, q_init=q_init,
                          W_init=W_init, p_init=p_init, W_max=W_max)
@@ -73,6 +76,10 @@ class FluidModel(QueueModel):
 
     def mean_window(self) -> float:
         return self.W
+
+    def telemetry(self) -> dict[str, float]:
+        """The keys only the fluid model has: ``marks`` (cumulative)."""
+        return {"marks": self.marks}
 
     def observe(self) -> tuple[float, float, float, float, float, float]:
         """``(q, W, R, p, p_applied, arrival_rate)``: the same values as the base class
@@ -108,10 +115,13 @@ class FluidModel(QueueModel):
         omp = 1.0 - p
         W, q, k, df = self.W, self.q, self.k, self.df
         arrived, drops, y = self.arrived, self.drops, self._y
+        arrived0, drops0 = arrived, drops
+        qs = self.q_sum
         served = dt * C
         r_min, fl = R_MIN, floor
         kf = float(k)            # k as a float (exact): float-only arithmetic is faster
         for k in range(k, k + n):
+            qs += q
             R = q * invC + Tp
             if R < r_min:
                 R = r_min
@@ -175,3 +185,6 @@ class FluidModel(QueueModel):
                 df = 0.0
         self.W, self.q, self.k, self.df = W, q, k + 1, df
         self.arrived, self.drops, self._y = arrived, drops, y
+        self.q_sum = qs
+        # p is the router's, held over the call: its marks are p times what it admitted
+        self.marks += self.p * ((arrived - arrived0) - (drops - drops0))

@@ -170,6 +170,8 @@ class LinuxModel:
         self._prev: Sample | None = None
         self._read_late = 0.0
         self.samples_lost = 0
+        self._rtt_samples = 0.0     # the passive RTT samples (count, sum [s]) of _take
+        self._rtt_sum = 0.0
 
     @staticmethod
     def flow_count(N: float) -> int:
@@ -217,6 +219,14 @@ class LinuxModel:
             self._prev, self._cur = self._cur, s
         self._read_late = (time.monotonic_ns() - (self._t0_ns + index * self._period_ns)) * 1e-9
         self.net.poll_status()
+        # the passive RTT samples (issue 17's estimator): one per packet the bottleneck sent in
+        # the period, each the senders' mean smoothed RTT (TCP_INFO's tcpi_rtt) as a stand-in for
+        # a TCP-timestamp monitor at the router (docs/plant.md, "The Linux model")
+        rtt = self.net.status("senders").get("rtt")
+        sent = self._delta("departed_bytes") / self._mtu
+        if rtt is not None and sent > 0.0:
+            self._rtt_samples += sent
+            self._rtt_sum += sent * float(rtt)
 
     # -- inputs ----------------------------------------------------------------------------
     @property
@@ -386,6 +396,11 @@ class LinuxModel:
             "retransmissions": float(st.get("total_retrans", 0)),
             "W_inflight": float(st["inflight"]) if st.get("inflight") is not None else 0.0,
             "flows_established": float(st.get("established", 0)),
+            # what the online estimator reads (docs/tuning.md section 17): the link's busy time,
+            # the flows a router would count (here its connections, as the senders report them)
+            # and the passive RTT samples (see _take)
+            "busy_time": s.busy_ns * 1e-9, "flows_seen": float(st.get("established", 0)),
+            "rtt_samples": self._rtt_samples, "rtt_sum": self._rtt_sum,
             "flows_ecn": float(st.get("ecn", 0)),
             "receivers_ecn": float(rc.get("ecn", 0)),
         }

@@ -84,7 +84,7 @@ def packet_options(values: Mapping[str, Any]) -> dict[str, Any]:
     return dict(sample_period=values["sample_period"], tcp=values["packet_tcp"],
                 ecn=values["packet_ecn"], drop_above=values["packet_drop_above"],
                 packet_size=values["packet_size"], start_spread=values["packet_start_spread"],
-                seed=values["seed"])
+                seed=values["seed"], flows_window=values["flows_window"])
 
 
 class PacketModel:
@@ -113,6 +113,9 @@ class PacketModel:
         initial flows start at uniform random times in [0, start_spread] [s].
     seed
         the ns-3 run number (``seed + 1``) and ``rng`` draw the start times.
+    flows_window
+        the ``flows_seen`` telemetry key counts the flows with a packet arriving at the
+        router in the last ``flows_window`` seconds [s] (issue 17's flow count).
     native
         None (the project's queue disc, driven by :attr:`p`), or ``(type, attributes)``:
         one of ns-3's own queue discs on the same network instead (``"ns3::PieQueueDisc"``,
@@ -126,7 +129,7 @@ class PacketModel:
                  sample_period: float, q_init: float = 0.0, W_init: float = 1.0, p_init: float = 0.0,
                  W_max: float = 1000.0, tcp: str = "newreno", ecn: bool = True,
                  drop_above: float = 1.0, packet_size: int = 1500, start_spread: float = 1.0,
-                 seed: int = 0, rng: np.random.Generator | None = None,
+                 seed: int = 0, flows_window: float = 2.0, rng: np.random.Generator | None = None,
                  native: tuple[str, Mapping[str, Any]] | None = None) -> None:
         global _current
         check_packet_values(dict(q_init=q_init, Tp_spread=0.0, buffer=buffer, packet_size=packet_size))
@@ -159,6 +162,7 @@ class PacketModel:
         cfg.ecn = bool(ecn)
         cfg.drop_above = float(drop_above)
         cfg.seed = int(seed)
+        cfg.flows_window = float(flows_window)
         starts = rng.uniform(0.0, float(start_spread), n) if start_spread > 0 else np.zeros(n)
         import cppyy
 
@@ -375,4 +379,9 @@ class PacketModel:
         departures = self._delta("departures")
         out["q_mean"] = self._rate("q_integral") if self._then is not None else self.q
         out["sojourn"] = self._delta("sojourn_sum") / departures if departures > 0 else 0.0
+        # what the online estimator reads (docs/tuning.md section 17): the link's busy time and the
+        # senders' RTT samples' sum (cumulative), the flows the queue disc saw in its window
+        out["busy_time"] = self._cur["busy_ns"] * 1e-9
+        out["rtt_sum"] = self._cur["rtt_sum"]
+        out["flows_seen"] = float(self._plant.FlowsSeen())
         return out

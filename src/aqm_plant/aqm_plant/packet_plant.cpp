@@ -18,6 +18,7 @@
 #include <cstdint>
 #include <deque>
 #include <string>
+#include <unordered_map>
 #include <vector>
 
 namespace aqm_packet
@@ -304,6 +305,7 @@ struct PlantConfig
     bool cubic = false;             // congestion control: NewReno (false) or Cubic (true)
     bool ecn = true;
     double drop_above = 1.0;        // p above this: drop instead of mark
+    double flows_window = 2.0;      // FlowsSeen(): flows with an arrival at the router in this window [s]
     double access_ratio = 100.0;    // access and reverse links run this many times faster than C
     uint32_t seed = 0;              // ns-3 run number
     std::vector<double> start_times; // [s], one per initial flow
@@ -322,6 +324,7 @@ class Plant
     {
         m_cfg = cfg;
         m_counters = Counters();
+        m_lastSeen.clear();
         RngSeedManager::SetSeed(1);
         RngSeedManager::SetRun(cfg.seed + 1);
         Config::SetDefault("ns3::TcpSocket::SegmentSize", UintegerValue(cfg.mss));
@@ -499,6 +502,18 @@ class Plant
 
     uint32_t ActiveFlows() const { return static_cast<uint32_t>(m_active.size()); }
 
+    // distinct flows (the queue disc item's 5-tuple hash, as a flow-aware router keys them) with
+    // a packet arriving at the router in the last flows_window seconds: what a router can count
+    uint32_t FlowsSeen()
+    {
+        int64_t cut = Simulator::Now().GetNanoSeconds() - std::llround(m_cfg.flows_window * 1e9);
+        for (auto it = m_lastSeen.begin(); it != m_lastSeen.end();)
+        {
+            it = it->second <= cut ? m_lastSeen.erase(it) : std::next(it);
+        }
+        return static_cast<uint32_t>(m_lastSeen.size());
+    }
+
     const Counters& GetCounters() const { return m_counters; }
 
     // mean congestion window and mean bytes in flight over the flows whose connection is
@@ -534,6 +549,7 @@ class Plant
         m_active.clear();
         m_started.clear();
         m_listen = nullptr;
+        m_lastSeen.clear();
         Simulator::Destroy();
     }
 
@@ -665,15 +681,17 @@ class Plant
     // the queue disc's trace sources: every packet arriving at the router is enqueued or
     // dropped before the enqueue (a drop with the disc full is an overflow, any other an
     // early drop); a mark is counted when the disc marks
-    void OnEnqueue(Ptr<const QueueDiscItem>)
+    void OnEnqueue(Ptr<const QueueDiscItem> item)
     {
         m_counters.arrivals++;
+        m_lastSeen[item->Hash(0)] = Simulator::Now().GetNanoSeconds();
         m_arrivalTimes.push_back(Simulator::Now());
     }
 
-    void OnDrop(Ptr<const QueueDiscItem>, const char*)
+    void OnDrop(Ptr<const QueueDiscItem> item, const char*)
     {
         m_counters.arrivals++;
+        m_lastSeen[item->Hash(0)] = Simulator::Now().GetNanoSeconds();
         if (m_disc->GetNPackets() >= m_limit)
         {
             m_counters.overflow_drops++;
@@ -746,6 +764,7 @@ class Plant
     std::vector<Ptr<TcpSocketBase>> m_flows;
     std::vector<bool> m_started;
     std::vector<std::size_t> m_active; // indices into m_flows, in start order
+    std::unordered_map<uint32_t, int64_t> m_lastSeen; // flow hash -> its last arrival [ns]
     uint32_t m_discPackets = 0;
     uint32_t m_devicePackets = 0;
     Time m_lastChange{0};

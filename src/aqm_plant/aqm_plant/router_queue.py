@@ -15,7 +15,9 @@ code, which a model that marks packet by packet applies), ``N``, ``C``, ``Tp``,
 (raising ``ValueError`` and changing nothing if refused), ``observe()`` (see
 :meth:`QueueModel.observe`), ``departure_rate()``, ``head_sojourn()`` (the
 time the fluid leaving now entered the queue: :meth:`QueueModel.head_sojourn`) and
-``served()`` (packets transmitted so far).  The queue is held in
+``served()`` (packets transmitted so far); for the online estimator (issue 17) also
+``q_sum`` (the queue summed over the steps: its time average is a difference over the
+steps of a period), ``flows_seen(window)`` and ``propagation_delay()``.  The queue is held in
 [0, buffer]; what would exceed the buffer is dropped and counted, and the
 dropped fraction ``f`` of the arrivals joins the congestion signal:
 ``p' = p + (1 - p) f`` (a dropped packet tells its flow about congestion as a
@@ -89,6 +91,8 @@ class QueueModel:
         self.arrived = 0.0
         self.drops = 0.0
         self.df = 0.0
+        #: the queue at the start of each step, summed over the steps [packet steps]
+        self.q_sum = 0.0
         self._check_history(self.history_steps(self.C, self.Tp))
         #: packets that have entered the queue so far (admitted: arrived and not dropped), the
         #: q_init packets counted as entering at t = 0; the models keep it step by step
@@ -230,6 +234,15 @@ class QueueModel:
         b = ring[i] if step < k else self._y
         a = ring[(step - 1) % L]
         return (k - step + (b - left) / (b - a)) * self.dt
+
+    def flows_seen(self, window: float) -> float:
+        """Flows that sent a packet to the router in the last ``window`` seconds [flows]: N
+        (every flow of the fluid model sends all the time: its window is at least 1)."""
+        return self.N
+
+    def propagation_delay(self) -> float:
+        """The round trip without queueing of the packets acknowledged now [s]: Tp."""
+        return self.Tp
 
     def departure_rate(self) -> float:
         """Packets/s leaving the queue now: C while it is not empty, else what arrives."""

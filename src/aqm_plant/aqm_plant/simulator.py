@@ -16,6 +16,7 @@ bit-identical trajectories.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -25,10 +26,11 @@ from aqm_common.timeutil import ns_to_sec, sec_to_ns
 
 from .flows import FlowModel
 from .fluid import FluidModel
+from .router_queue import R_MIN, QueueModel
 from .params import PLANT_PARAMS, RUNTIME_PARAMS, check_plant_values, flow_options
 from .scenarios import scenario_events
 
-__all__ = ["PlantSimulator", "TELEMETRY_KEYS", "MARKING_CODES"]
+__all__ = ["PlantSimulator", "TELEMETRY_KEYS", "OBSERVATION_TELEMETRY", "MARKING_CODES"]
 
 _SPECS = {s.name: s for s in PLANT_PARAMS}
 
@@ -36,7 +38,12 @@ _SPECS = {s.name: s for s in PLANT_PARAMS}
 #: :meth:`aqm_plant.flows.FlowModel.telemetry`)
 TELEMETRY_KEYS = ("t", "q", "W", "R", "p", "p_applied", "throughput", "utilisation",
                   "arrival_rate", "drops", "N", "C", "Tp", "invalid_p", "p_clamped", "p_ignored",
-                  "marking", "marking_ignored", "head_sojourn", "served")
+                  "marking", "marking_ignored", "head_sojourn", "served", "q_mean", "arrivals",
+                  "busy_time", "marks", "flows_seen", "rtt_samples", "rtt_sum")
+#: the keys a router (or a passive monitor beside it) observes, for the tuner's online
+#: estimate of N, C, Tp (docs/tuning.md section 17; every model publishes them)
+OBSERVATION_TELEMETRY = ("t", "q", "q_mean", "arrivals", "served", "busy_time", "utilisation", "marks",
+                         "drops", "flows_seen", "rtt_samples", "rtt_sum")
 #: the marking codes a router that marks packet by packet knows (docs/controller.md: 0
 #: independent marks with p; RED's 1 below min_th, 2 count spacing, 3 wait spacing, 4 forced)
 MARKING_CODES = (0.0, 1.0, 2.0, 3.0, 4.0)
@@ -103,6 +110,16 @@ class PlantSimulator:
         #: the packet model measures what its link transmitted (link_use); the others serve
         #: what was admitted and has left
         self._measured_link = hasattr(self.model, "link_use")
+        #: the fluid and per-flow models: the estimator's keys are formed here (the packet and
+        #: Linux models measure them on their network)
+        self._observed = isinstance(self.model, QueueModel)
+        self._q_mean = float(self.model.q)
+        self._busy_time = 0.0
+        self._rtt_samples = 0.0
+        self._rtt_sum = 0.0
+        #: (send time + its RTT, send time, RTT) at each period's middle: the RTT samples of
+        #: the packets acknowledged at a time t are those sent at s with s + R(s) = t
+        self._rtt_history: deque = deque()
 
     # -- time ------------------------------------------------------------------------
     @property
@@ -202,6 +219,7 @@ class PlantSimulator:
         m = self.model
         arrived, drops, q = m.arrived, m.drops, m.q
         link = m.link_use() if self._measured_link else None
+        q_sum, t0 = (m.q_sum, self.t_ns) if self._observed else (0.0, 0)
         mark = None          # (arrived, drops, q) at the last change of C in this period
         busy = 0.0           # busy time [s] before it
         left = self.sample_steps
@@ -225,11 +243,44 @@ class PlantSimulator:
             served, busy_ns = m.link_use()
             self._period = ((served - link[0]) / T, (busy_ns - link[1]) / self.sample_period_ns)
         else:
-            throughput = _left(m, arrived, drops, q) / T
+            left = _left(m, arrived, drops, q)
+            throughput = left / T
             if mark is None:          # one C over the whole period
                 self._period = (throughput, throughput / m.C)
+                busy_s = left / m.C
             else:
-                self._period = (throughput, (busy + _left(m, *mark) / m.C) / T)
+                busy_s = busy + _left(m, *mark) / m.C
+                self._period = (throughput, busy_s / T)
+            if self._observed:
+                self._observe_period(t0, q_sum, left, busy_s)
+
+    def _observe_period(self, t0_ns: int, q_sum: float, served: float, busy_s: float) -> None:
+        """The estimator's keys of the fluid and per-flow models over the period just run.
+
+        ``q_mean``: the mean of q over the period's dt steps; ``busy_time``: the time the
+        link was busy (what it served over C); the passive RTT samples: one per packet
+        served, each the round trip R(s) = q(s)/C + Tp of a packet sent at s with
+        s + R(s) = the period's middle (R from the queue's mean at the periods' middles;
+        the per-flow model's Tp is its flows' Tp_i weighted by their rates).
+        """
+        m = self.model
+        self._q_mean = (m.q_sum - q_sum) / self.sample_steps
+        self._busy_time += busy_s
+        mid = 0.5 * (ns_to_sec(t0_ns) + ns_to_sec(self.t_ns))
+        R = self._q_mean / m.C + m.propagation_delay()
+        if R < R_MIN:
+            R = R_MIN
+        hist = self._rtt_history
+        hist.append((mid + R, mid, R))
+        if served > 0.0:
+            while len(hist) > 1 and hist[1][0] <= mid:
+                hist.popleft()
+            f0, s0, R0 = hist[0]
+            if len(hist) > 1 and f0 < mid:
+                f1, s1, R1 = hist[1]
+                R0 += (R1 - R0) * (mid - f0) / (f1 - f0)
+            self._rtt_samples += served
+            self._rtt_sum += served * R0
 
     # -- outputs ---------------------------------------------------------------------
     def sample(self) -> dict[str, float]:
@@ -278,7 +329,11 @@ class PlantSimulator:
             "head_sojourn": m.head_sojourn(),
             "served": m.served(),
         }
-        extra = getattr(m, "telemetry", None)   # the per-flow and packet models' own keys
+        if self._observed:      # the estimator's keys (the packet and Linux models add theirs)
+            out.update(q_mean=self._q_mean if self._period is not None else q, arrivals=m.arrived,
+                       busy_time=self._busy_time, flows_seen=m.flows_seen(self.values["flows_window"]),
+                       rtt_samples=self._rtt_samples, rtt_sum=self._rtt_sum)
+        extra = getattr(m, "telemetry", None)   # the models' own keys
         if extra is not None:
             out.update(extra())
         return out

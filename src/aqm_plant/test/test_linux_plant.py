@@ -146,6 +146,22 @@ def test_the_network_follows_N_C_Tp(run):
         assert np.mean(cols["R"][ph]) == pytest.approx(expected, rel=0.25)
 
 
+def test_the_estimators_keys(run):
+    """Issue 17's observation keys: the busy time is the data plane's (its growth per period
+    the utilisation), flows_seen the established connections, the RTT samples one per packet
+    sent, each the senders' mean smoothed RTT (cumulative counters)."""
+    cols, *_ = run
+    span = np.diff(cols["t"])
+    assert np.allclose(np.diff(cols["busy_time"]), cols["utilisation"][1:] * span, rtol=1e-6, atol=1e-9)
+    assert np.array_equal(cols["flows_seen"], cols["flows_established"])
+    for key in ("rtt_samples", "rtt_sum", "busy_time", "arrivals"):
+        assert np.all(np.diff(cols[key]) >= 0), key
+    ph = _phase(cols, 5.0, 8.0)
+    k = np.flatnonzero(ph)
+    rtt = (cols["rtt_sum"][k[-1]] - cols["rtt_sum"][k[0]]) / (cols["rtt_samples"][k[-1]] - cols["rtt_samples"][k[0]])
+    assert rtt == pytest.approx(np.mean(cols["R"][ph]), rel=0.1)
+
+
 def test_nothing_is_left_after_close(run):
     *_, pids, spaces = run
     assert not [p for p in pids.values() if _alive(p)]

@@ -88,32 +88,45 @@ def gain_certifier(gains: Mapping[str, float], values: Mapping[str, Any]) -> Cer
         ``Kp`` [1/packet], ``Ki`` [1/(packet s)], ``Kd`` [s/packet] (a design's ``gains``).
     values : mapping
         The tuner's values the gains were designed with (:data:`aqm_tuner.params.TUNER_PARAMS`
-        names: q0, the loop, the weights, the coefficients; N, C, Tp are replaced).
+        names: q0, the loop, the calibration, the weights, the coefficients; N, C, Tp are
+        replaced; ``derivative_filter_tc`` the filter the design was made for, the one it
+        chose when it had a range).
 
     Returns
     -------
     Certifier
-        ``certify(network)``: :func:`aqm_tuner.design.evaluate` at the normalised gains
-        of (Kp, Ki, Kd) on ``network`` with the design's q0 and loop (a few tens of ms);
-        a network the design refuses (outside its domain, no equilibrium, gains outside
-        the point box) gives a certificate with the reason.
+        ``certify(network)``: the stability test of the design's certificate
+        (:func:`aqm_tuner.design.certify`: the rightmost characteristic roots and the Nyquist
+        count agree that no root is unstable) of (Kp, Ki, Kd) on the plant description the
+        design uses (:func:`aqm_tuner.params.plant_description`: the loop and the
+        calibration's gain factor and extra delay) at ``network`` with the design's q0 (a
+        few tens of ms); a network the design refuses (outside its domain, no equilibrium,
+        gains outside the point box) gives a certificate with the reason.
     """
-    from .design import evaluate
-    from .linear_model import operating_point, r_from_gains
-    from .params import design_kwargs
+    import numpy as np
+
+    from .design import check_point
+    from .params import plant_description
+    from .roots import QuasiPolynomial, rightmost_roots
+    from .stability import nyquist_counts
 
     kp, ki, kd = (float(gains[k]) for k in ("Kp", "Ki", "Kd"))
-    kw = {k: v for k, v in design_kwargs({**values, "N": 1.0, "C": 1.0, "Tp": 0.0}).items()
-          if k not in ("N", "C", "Tp", "q0")}
-    q0 = float(values["q0"])
+    base = dict(values)
 
     def certify(network: Network) -> GainCertificate:
         try:
-            op = operating_point(network.N, network.C, network.Tp, q0)
-            ev = evaluate(*r_from_gains(kp, ki, kd, op), network.N, network.C, network.Tp, q0, **kw)
+            model = plant_description({**base, "N": network.N, "C": network.C, "Tp": network.Tp})
+            r = model.normalised(kp, ki, kd)
+            check_point(model, r.r0, r.r1, r.r2)
+            # the stability part of the design's certificate (design.certify): the rightmost
+            # roots of the characteristic quasi-polynomial and the Nyquist count must agree
+            roots = rightmost_roots(QuasiPolynomial.from_terms(model.quasi_polynomial(r.r0, r.r1, r.r2)),
+                                    count=6)
+            alpha = float(np.max(roots.real)) if roots.size else -math.inf
+            z = int(nyquist_counts(model, np.array([[r.r0, r.r1, r.r2]]))[0])
         except (ValueError, ArithmeticError) as exc:
             return GainCertificate(network, False, math.nan, str(exc))
-        return GainCertificate(network, bool(ev.stable), float(ev.spectral_abscissa))
+        return GainCertificate(network, bool(z == 0 and alpha < 0), alpha)
 
     return certify
 

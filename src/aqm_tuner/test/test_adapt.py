@@ -200,6 +200,30 @@ def test_guard_with_the_production_certifier_on_the_issues_case():
     assert not bad.stable and "no TCP equilibrium" in bad.reason and "cannot be certified" in bad.text()
 
 
+def test_the_certifier_certifies_on_the_calibrated_plant_the_design_uses():
+    """Defect (phase 2): the certifier evaluated the gains on the fluid model whatever the
+    calibration.  With gain_factor = 3 (the real plant's gain 3 times the fluid model's) the
+    design for the fluid plant is unstable on the calibrated plant (abscissa +0.12 1/s): the
+    certifier must say so (it said 'certified stable', abscissa -0.63), as the design's own
+    evaluate does on that plant description."""
+    from aqm_tuner.design import design, evaluate
+    from aqm_tuner.params import design_inputs, plant_description
+
+    fluid = {**defaults(TUNER_PARAMS), "N": 40.0, "C": 250.0, "Tp": 0.3, "q0": Q0}
+    d = design(**design_inputs(fluid))
+    calibrated = {**fluid, "gain_factor": 3.0}
+    cert = gain_certifier(d.gains.to_dict(), calibrated)(DESIGN)
+    model = plant_description(calibrated)
+    r = model.normalised(d.gains.Kp, d.gains.Ki, d.gains.Kd)
+    ev = evaluate(r.r0, r.r1, r.r2, plant=model)
+    assert not ev.stable and not cert.stable and cert.evaluated
+    assert cert.spectral_abscissa == pytest.approx(ev.spectral_abscissa, rel=1e-9)
+    assert cert.spectral_abscissa > 0.1
+    # and on the fluid values the same gains are certified, as the design says
+    on_fluid = gain_certifier(d.gains.to_dict(), fluid)(DESIGN)
+    assert on_fluid.stable and on_fluid.spectral_abscissa == pytest.approx(d.spectral_abscissa, rel=1e-9)
+
+
 @pytest.mark.parametrize("cls, kwargs, text", [
     (RetuneSettings, {"band_N": 0.0}, "retune.band_N = 0.0 is out of range: must be in (0, 10]"),
     (RetuneSettings, {"band_C": -0.1}, "retune.band_C = -0.1 is out of range"),
