@@ -96,6 +96,10 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     p.add_argument("--retune-at", metavar="T",
                    help="at simulated time T, retune the tuner for --N/--C/--Tp (over ROS: a "
                         "SetParameters call; in lockstep the plant waits at T for the new gains)")
+    p.add_argument("--adapt", action="store_true",
+                   help="self-tuning: the tuner estimates N, C, Tp from the plant's telemetry and "
+                        "retunes by itself (aqm_tuner.adapt = true; over ROS in lockstep the tuner "
+                        "holds the plant at each decision, so the run equals the in-process loop)")
     p.add_argument("--N", metavar="FLOWS", help="retune event: number of flows")
     p.add_argument("--C", metavar="PKTS_PER_S", help="retune event: capacity [packets/s]")
     p.add_argument("--Tp", metavar="S", help="retune event: propagation delay [s]")
@@ -115,6 +119,8 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
 def _overrides(args) -> list[tuple[str, str]]:
     """(origin, ``node.param=value``) for every ``--set`` and every parameter flag."""
     out = [(f"--set {shown(text)}", text) for text in args.set]
+    if getattr(args, "adapt", False):
+        out.append(("--adapt", f"{TUNER_NODE}.adapt=true"))
     for flag, f in {**PARAMETER_FLAGS, **RUN_PARAMETER_FLAGS}.items():
         raw = getattr(args, _dest(flag), None)
         if raw is not None:
@@ -151,6 +157,9 @@ def _retunes(args, config) -> list[tuple[float, dict[str, float]]]:
         return []
     if not given:
         raise ParameterError("--retune-at needs at least one of --N, --C, --Tp")
+    if config.tuner["adapt"]:
+        raise ParameterError("--retune-at with the tuner's adapt = true: the self-tuning tuner "
+                             "retunes by itself (drop --retune-at, or --adapt / adapt: true)")
     at = float(_number("--retune-at", args.retune_at))
     duration = float(config.plant["duration"])
     if not (math.isfinite(at) and 0 < at < duration):
@@ -332,14 +341,15 @@ def _designs(trace) -> list[dict[str, Any]]:
     t = trace["t"]
     gains = (np.stack([trace[k] for k in ("ctl.kp", "ctl.ki", "ctl.kd")], axis=1)
              if all(k in trace for k in ("ctl.kp", "ctl.ki", "ctl.kd")) else None)
-    for seen, design in trace.designs:
+    whys = list(getattr(trace, "whys", [])) + [""] * len(trace.designs)
+    for (seen, design), why in zip(trace.designs, whys):
         seen = float(seen) if seen is not None and math.isfinite(seen) else 0.0
         live = seen
         if gains is not None:
             g = design["gains"]
             hit = np.flatnonzero((t >= seen) & np.all(gains == [g["Kp"], g["Ki"], g["Kd"]], axis=1))
             live = float(t[hit[0]]) if hit.size else math.nan
-        out.append({"seen_at": seen, "live_from": live, "design": design})
+        out.append({"seen_at": seen, "live_from": live, "why": why, "design": design})
     return out
 
 
@@ -379,8 +389,11 @@ def _report(config, q_ref: float, designs: list, metrics: dict, extra_rows: list
             print("\n== tuning (controller gains pushed by the tuner)")
         else:
             live = d["live_from"]
-            print(f"\n== design {i + 1} (retune; seen at t = {d['seen_at']:g} s, "
+            kind = "adaptive retune" if d.get("why", "").startswith("adaptive") else "retune"
+            print(f"\n== design {i + 1} ({kind}; seen at t = {d['seen_at']:g} s, "
                   + (f"gains live from t = {live:g} s)" if math.isfinite(live) else "its gains never went live)"))
+            if kind == "adaptive retune":
+                print(f"   {d['why']}")
         print(design_table(d["design"]))
     window = next((text for name, _, text in extra_rows if name == "window"), None)
     print(f"\n== closed loop (q_ref = {q_ref:g} packets; steady state over "
@@ -509,9 +522,11 @@ def _start_run(args, config, retunes, domain: int, out: Path) -> int:
         say(line)
     say(f"   ROS_DOMAIN_ID={domain}, discovery LOCALHOST"
         + (", private network namespace" if os.environ.get("AQM_PRIVATE_NETNS") == "1" else ""))
+    lockstep = config.plant["real_time_factor"] == 0
     stack = StackRun(config.path, out, env, overrides=config.overrides, events=events,
                      duration=duration, sample_period=config.plant["sample_period"],
-                     lockstep=config.plant["real_time_factor"] == 0, log=say)
+                     lockstep=lockstep, log=say,
+                     hold=config.tuner["retune.period"] if config.tuner["adapt"] else None)
     try:
         outcome = stack.run()
     except RunFailed as exc:

@@ -8,7 +8,13 @@ in lockstep mode:
    the pushed values (Kp, Ki, Kd, p_ff = p0, q_ref = q0, derivative filter);
 2. at each sample time t_k the plant reports q(t_k); the law computes p from
    ``(ns_to_sec(t_k), q)`` (and its marking code); the plant applies both from
-   t_k on and integrates to t_{k+1}.
+   t_k on and integrates to t_{k+1};
+3. with the tuner's ``adapt`` on (issue 17), the tuner's self-tuning
+   (:class:`aqm_tuner.selftune.SelfTuner`) takes every telemetry sample and, at each
+   decision of its schedule, before the first sample at or after its time, may retune
+   for the estimated network: the design, warm-started from the newest, goes to the
+   law before that sample, as the tuner node holds a lockstep plant at that sample
+   until its push is live (``hold_plant``).
 
 Same parameters and random seed, same floating-point operations in the same
 order: the ROS lockstep run reproduces this trajectory bit for bit.
@@ -83,6 +89,20 @@ class LoopResult:
     #: wall-clock time of the run [s]
     seconds: float = 0.0
     events: list[RetuneOutcome] = field(default_factory=list)
+    #: the adaptive loop's decisions that retuned or found the told network wrong
+    #: (:func:`decision_record`); empty without ``adapt``
+    decisions: list[dict] = field(default_factory=list)
+
+
+#: the trace columns of the online estimate (adaptive runs): ``est.<key>`` for these keys of
+#: :meth:`aqm_tuner.estimator.NetworkEstimate.values`
+ESTIMATE_COLUMNS = ("N", "N_se", "C", "C_se", "Tp", "Tp_se", "N_window", "N_state", "C_state", "Tp_state")
+
+
+def decision_record(d) -> dict[str, Any]:
+    """A JSON-ready record of a :class:`aqm_tuner.selftune.Decision` (both loop verbs report it)."""
+    return {"t": d.t, "retune": d.retune.to_dict() if d.retune is not None else None,
+            "guard": d.finding.to_dict() if d.finding is not None else None}
 
 
 def tuned_controller_values(config: StackConfig, tune: bool = True) -> tuple[dict[str, Any], dict | None]:
@@ -144,6 +164,11 @@ def simulate(config: StackConfig, *, tune: bool = True,
     after T the tuner's parameters change, it designs anew and the controller gets
     the new values before that sample, as ``aqm run --retune-at`` does in lockstep
     (where the plant pauses at T for it).  A refused retune changes nothing.
+
+    With the tuner's ``adapt`` true (and ``tune``) the loop is the self-tuning one of the
+    module docstring: the trace gets the estimate's columns (:data:`ESTIMATE_COLUMNS`
+    as ``est.*``), every retune is a design of the run, and ``decisions`` lists the
+    decisions that retuned or in which the guard found the told network wrong.
     """
     from aqm_common.params import validate_all
     from aqm_common.timeutil import sec_to_ns
@@ -152,6 +177,7 @@ def simulate(config: StackConfig, *, tune: bool = True,
 
     from aqm_tuner.design import design
     from aqm_tuner.params import TUNER_PARAMS
+    from aqm_tuner.selftune import SelfTuner, told_network
 
     duration = float(config.plant["duration"])
     check_loop_duration(config.plant)
@@ -162,11 +188,32 @@ def simulate(config: StackConfig, *, tune: bool = True,
     tuner = dict(config.tuner)
     pending = sorted(((sec_to_ns(at), float(at), dict(v)) for at, v in retunes), key=lambda e: e[0])
     designs = [(0.0, result)] if result is not None else []
+    whys = ["start-up"] if result is not None else []
     events: list[RetuneOutcome] = []
+    decisions: list[dict] = []
     rows = _Columns()
     next_report = 0.0
+    selftune = None
+    if result is not None and tuner["adapt"]:
+        selftune = SelfTuner(tuner)
+        selftune.designed(result, tuner)
     while not sim.finished:
         t_ns = sim.t_ns
+        if selftune is not None and selftune.due(t_ns):
+            d = selftune.decide(told_network(tuner), tuner["q0"], t_ns)
+            if d.retunes:
+                request = d.request_values(tuner)
+                try:
+                    new = design(**design_inputs(request), previous=designs[-1][1]).to_dict()
+                except (ValueError, ArithmeticError):
+                    selftune.failed()
+                else:
+                    law.set_params(controller_values(new, request))
+                    designs.append((ns_to_sec(t_ns), new))
+                    whys.append(d.why())
+                    selftune.designed(new, request)
+            if d.retunes or d.finding is not None:
+                decisions.append(decision_record(d))
         while pending and t_ns >= pending[0][0]:
             _, at, changes = pending.pop(0)
             event = RetuneOutcome(at, ns_to_sec(t_ns),
@@ -184,16 +231,24 @@ def simulate(config: StackConfig, *, tune: bool = True,
             tuner = candidate
             law.set_params(controller_values(new, tuner))
             designs.append((ns_to_sec(t_ns), new))
+            whys.append("parameter change " + ", ".join(f"{k}={v!r}" for k, v in changes.items()))
+            if selftune is not None:
+                selftune.designed(new, tuner)
         sample = sim.sample()
         p = law.update(ns_to_sec(t_ns), sample["q"], sample.get("head_sojourn"), sample.get("served"))
         sim.set_mark_probability(p, law.marking)
-        rows.append(sample_row(t_ns, sample, p, law.state()))
+        row = sample_row(t_ns, sample, p, law.state())
+        if selftune is not None:
+            est = selftune.observe(sample).values()
+            for k in ESTIMATE_COLUMNS:
+                row["est." + k] = est[k]
+        rows.append(row)
         sim.advance()
         if progress is not None and ns_to_sec(t_ns) >= next_report:
             progress(ns_to_sec(t_ns), duration)
             next_report += max(duration / 20.0, 1.0)
-    trace = Trace(rows.columns(), designs)
-    return LoopResult(trace, result, ctl_values, time.perf_counter() - start, events)
+    trace = Trace(rows.columns(), designs, whys=whys)
+    return LoopResult(trace, result, ctl_values, time.perf_counter() - start, events, decisions)
 
 
 #: the paper's nominal network (N, C, Tp, q0) and its two published PID points (Kp, Ki, Kd)

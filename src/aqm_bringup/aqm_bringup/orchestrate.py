@@ -28,6 +28,13 @@ the new gains act from sample T on and the run is reproducible.  (Against the
 wall clock the same retune would take about half a second of simulated time,
 in lockstep it would take whatever the loop ran meanwhile.)  A restart does not
 pause: the point is to see the plant go on without its controller.
+
+A self-tuning run in lockstep (``hold``: the tuner's ``retune.period``) hands the plant's
+``pause_at`` to the tuner instead (issue 17): the tuner starts with ``hold_plant`` and the
+plant with ``pause_at`` = its first decision time; at each decision the tuner holds the
+plant until the decision's retune is live and sets the next ``pause_at``.  The plant is
+released only once the tuner subscribes its telemetry, so that the estimate sees every
+sample, as the in-process loop's does.
 """
 
 from __future__ import annotations
@@ -117,7 +124,8 @@ class StackRun:
                  lockstep: bool = True, namespace: str = "",
                  prefixes: Mapping[str, Sequence[str]] | None = None,
                  startup_timeout: float = 60.0, stall_timeout: float = 30.0,
-                 log: Callable[[str], None] = print, progress_period: float = 2.0) -> None:
+                 log: Callable[[str], None] = print, progress_period: float = 2.0,
+                 hold: float | None = None) -> None:
         self.config_path = Path(config_path)
         self.out_dir = Path(out_dir)
         self.env = dict(env)
@@ -135,6 +143,11 @@ class StackRun:
         self.stall_timeout = stall_timeout
         self.log = log
         self.progress_period = progress_period
+        #: lockstep self-tuning: the tuner holds the plant at its decisions, every ``hold`` s
+        self.hold = hold if (hold and lockstep) else None
+        if self.hold is not None and any(e.pause for e in self.events):
+            raise ValueError("a self-tuning lockstep run (hold) cannot also pause for events: the "
+                             "tuner holds the plant")
         self.procs: dict[str, NodeProcess] = {}
         self.mcap = self.out_dir / "run.mcap"
         self._t_sim = 0.0
@@ -259,9 +272,10 @@ class StackRun:
         try:
             self._start_ros()
             self.start_process(CONTROLLER_NODE)
-            self.start_process(TUNER_NODE)
+            self.start_process(TUNER_NODE, **({"hold_plant": True} if self.hold else {}))
             # paused: it publishes nothing until released, so it can start with the others
-            self.start_process(PLANT_NODE, paused=True, pause_at=self._next_pause_at(self.events))
+            self.start_process(PLANT_NODE, paused=True,
+                               pause_at=self.hold if self.hold else self._next_pause_at(self.events))
             self.log("waiting for the tuner's first design to reach the controller ...")
             deadline = time.monotonic() + self.startup_timeout
             while not self._tuner_pushed.wait(0.1):
@@ -286,7 +300,11 @@ class StackRun:
         recording could miss the start of the run.
         """
         deadline = time.monotonic() + self.startup_timeout
-        while not all(self.recorder.publisher_count(t) >= 1 for t in self._loop_topics):
+        # a holding tuner must see the telemetry from sample 0 on (its subscription and the
+        # recorder's: two subscribers)
+        tuner_ready = (lambda: self.ros.node.count_subscribers(self._telemetry_topic) >= 2) if self.hold \
+            else (lambda: True)
+        while not (all(self.recorder.publisher_count(t) >= 1 for t in self._loop_topics) and tuner_ready()):
             self._check_alive()
             if time.monotonic() > deadline:
                 missing = [t for t in self._loop_topics if self.recorder.publisher_count(t) < 1]

@@ -21,9 +21,10 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from aqm_common.interfaces import (CONTROLLER_NODE, CONTROLLER_STATE_TOPIC, MARK_TOPIC, PLANT_NODE,
-                                   PLANT_TELEMETRY_TOPIC, QUEUE_TOPIC, TUNER_NODE, TUNING_RESULT_TOPIC,
-                                   clock_topic, diagnostic_values, resolve_topic)
+from aqm_common.interfaces import (CONTROLLER_NODE, CONTROLLER_STATE_TOPIC, MARK_TOPIC,
+                                   NETWORK_ESTIMATE_TOPIC, PLANT_NODE, PLANT_TELEMETRY_TOPIC, QUEUE_TOPIC,
+                                   TUNER_NODE, TUNING_RESULT_TOPIC, clock_topic, diagnostic_values,
+                                   resolve_topic)
 from aqm_common.timeutil import ns_to_sec
 
 
@@ -37,6 +38,9 @@ class Trace:
     designs: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
     #: per-topic message counts (recordings only)
     counts: dict[str, int] = field(default_factory=dict)
+    #: why each design of :attr:`designs` was made (the tuner's request: ``start-up``,
+    #: ``parameter change N=40.0``, ``adaptive retune (band) for the estimated network ...``)
+    whys: list[str] = field(default_factory=list)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.columns[name]
@@ -94,6 +98,9 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
     t_state = resolve_topic(CONTROLLER_STATE_TOPIC, CONTROLLER_NODE, namespace)
     t_result = resolve_topic(TUNING_RESULT_TOPIC, TUNER_NODE, namespace)
     t_clock = clock_topic(namespace)
+    t_estimate = resolve_topic(NETWORK_ESTIMATE_TOPIC, TUNER_NODE, namespace)
+    estimates: dict[int, dict] = {}
+    whys: list[str] = []
     queue: dict[int, float] = {}
     order: list[int] = []
     marks: dict[int, float] = {}
@@ -126,12 +133,17 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
             if design is not None and v.get("generation") not in generations:
                 generations.add(v.get("generation"))
                 designs.append((last_clock, design))
+                whys.append(str(v.get("why", "")))
+        elif topic == t_estimate:
+            estimates[stamp(msg)] = diagnostic_values(msg)
     rows = []
     for k in order:
         if tel and k not in tel:
             continue     # not a sample of the plant (another publisher on the topic: a stray)
         row = sample_row(k, tel.get(k, {}), marks.get(k, math.nan), state.get(k))
+        for key, value in estimates.get(k, {}).items():     # the tuner's estimate at this sample
+            row["est." + key] = value
         # the plant's q (a stray with the stamp of one of its samples cannot replace it)
         row["q"] = tel[k]["q"] if "q" in tel.get(k, {}) else queue[k]
         rows.append(row)
-    return Trace(rows_to_columns(rows), designs, counts)
+    return Trace(rows_to_columns(rows), designs, counts, whys)

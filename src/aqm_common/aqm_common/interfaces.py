@@ -17,6 +17,9 @@ PLANT_TELEMETRY_TOPIC = "~/telemetry"
 CONTROLLER_STATE_TOPIC = "~/state"
 #: tuning result, diagnostic_msgs/msg/DiagnosticArray, transient-local (latched)
 TUNING_RESULT_TOPIC = "~/result"
+#: the tuner's online estimate of N, C, Tp (issue 17), diagnostic_msgs/msg/DiagnosticArray,
+#: one status with numeric KeyValues (aqm_tuner.estimator.ESTIMATE_KEYS)
+NETWORK_ESTIMATE_TOPIC = "~/network_estimate"
 #: std_srvs/srv/Trigger on the tuner: retune with the current parameters
 RETUNE_SERVICE = "~/retune"
 

@@ -15,8 +15,8 @@ issue 17 (docs/tuning.md, section 17):
 
 The certificate is a callable ``certify(network) -> GainCertificate`` injected into
 both, so they are testable without designing; in production it is
-:func:`gain_certifier` (``aqm_tuner.design.evaluate`` of the live gains on the
-estimated network at the design's q0 and loop).  A deviation of Tp is measured
+:func:`aqm_tuner.selftune.gain_certifier` (the design's stability test of the live gains
+on the estimated network, on the plant description the design uses).  A deviation of Tp is measured
 relative to the design's round trip ``R0 = q0/C + Tp``, not to Tp: the loop depends
 on Tp through R0, and a design for Tp = 0 is valid (a relative change of Tp would be
 infinite there).  Their parameters are :data:`ADAPT_PARAMS` (the tuner's, in phase 2).
@@ -33,7 +33,7 @@ from aqm_common.params import ParamSpec
 from .estimator import ESTIMATOR_PARAMS, Estimate, Network, NetworkEstimate, _SpecSettings
 
 __all__ = ["RetunePolicy", "RetuneDecision", "RetuneSettings", "WrongNetworkGuard", "GuardFinding",
-           "GuardSettings", "GainCertificate", "Certifier", "gain_certifier", "deviations",
+           "GuardSettings", "GainCertificate", "Certifier", "deviations",
            "RETUNE_PARAMS", "GUARD_PARAMS", "ESTIMATE_NODE_PARAMS", "ADAPT_PARAMS", "check_adapt_values", "QUANTITIES"]
 
 QUANTITIES = ("N", "C", "Tp")
@@ -79,58 +79,6 @@ class GainCertificate:
 Certifier = Callable[[Network], GainCertificate]
 
 
-def gain_certifier(gains: Mapping[str, float], values: Mapping[str, Any]) -> Certifier:
-    """The production certifier: the live gains evaluated on a network.
-
-    Parameters
-    ----------
-    gains : mapping
-        ``Kp`` [1/packet], ``Ki`` [1/(packet s)], ``Kd`` [s/packet] (a design's ``gains``).
-    values : mapping
-        The tuner's values the gains were designed with (:data:`aqm_tuner.params.TUNER_PARAMS`
-        names: q0, the loop, the calibration, the weights, the coefficients; N, C, Tp are
-        replaced; ``derivative_filter_tc`` the filter the design was made for, the one it
-        chose when it had a range).
-
-    Returns
-    -------
-    Certifier
-        ``certify(network)``: the stability test of the design's certificate
-        (:func:`aqm_tuner.design.certify`: the rightmost characteristic roots and the Nyquist
-        count agree that no root is unstable) of (Kp, Ki, Kd) on the plant description the
-        design uses (:func:`aqm_tuner.params.plant_description`: the loop and the
-        calibration's gain factor and extra delay) at ``network`` with the design's q0 (a
-        few tens of ms); a network the design refuses (outside its domain, no equilibrium,
-        gains outside the point box) gives a certificate with the reason.
-    """
-    import numpy as np
-
-    from .design import check_point
-    from .params import plant_description
-    from .roots import QuasiPolynomial, rightmost_roots
-    from .stability import nyquist_counts
-
-    kp, ki, kd = (float(gains[k]) for k in ("Kp", "Ki", "Kd"))
-    base = dict(values)
-
-    def certify(network: Network) -> GainCertificate:
-        try:
-            model = plant_description({**base, "N": network.N, "C": network.C, "Tp": network.Tp})
-            r = model.normalised(kp, ki, kd)
-            check_point(model, r.r0, r.r1, r.r2)
-            # the stability part of the design's certificate (design.certify): the rightmost
-            # roots of the characteristic quasi-polynomial and the Nyquist count must agree
-            roots = rightmost_roots(QuasiPolynomial.from_terms(model.quasi_polynomial(r.r0, r.r1, r.r2)),
-                                    count=6)
-            alpha = float(np.max(roots.real)) if roots.size else -math.inf
-            z = int(nyquist_counts(model, np.array([[r.r0, r.r1, r.r2]]))[0])
-        except (ValueError, ArithmeticError) as exc:
-            return GainCertificate(network, False, math.nan, str(exc))
-        return GainCertificate(network, bool(z == 0 and alpha < 0), alpha)
-
-    return certify
-
-
 def deviations(estimate: Network, design: Network, q0: float) -> dict[str, float]:
     """Relative deviation of ``estimate`` from ``design`` per quantity (dimensionless).
 
@@ -159,7 +107,7 @@ RETUNE_PARAMS = [
               "leaves the band (relative to the design's round trip R0 = q0/C + Tp)", **_BAND),
     ParamSpec("retune.hysteresis", 0.5, "the estimate is back inside the band below (1 - "
               "hysteresis) times the band", min=0.0, max=1.0, max_exclusive=True),
-    ParamSpec("retune.dwell", 1.0, "the estimate must stay outside the band this long before a "
+    ParamSpec("retune.dwell", 3.0, "the estimate must stay outside the band this long before a "
               "retune", "s", min=0.0, max=3600.0),
     ParamSpec("retune.min_interval", 5.0, "least time between two band retunes (a retune for "
               "gains not certified on the estimate does not wait)", "s", min=0.0, max=3600.0),
@@ -181,6 +129,10 @@ ESTIMATE_NODE_PARAMS = [
               "(relative names resolve in the tuner's namespace)", read_only=True),
     ParamSpec("network_estimate_period", 0.1, "how often ~/network_estimate is published (0: "
               "after every telemetry sample)", "s", min=0.0, max=60.0),
+    ParamSpec("hold_plant", False, "lockstep runs: hold the plant (its pause_at parameter) at every "
+              "decision of the policy until that decision's retune is live, so that an adaptive run "
+              "is reproducible (`aqm run --adapt` sets it in lockstep; the plant must start with "
+              "pause_at = retune.period)", read_only=True),
 ]
 #: every parameter of self-tuning (the tuner registers these in phase 2)
 ADAPT_PARAMS = ESTIMATOR_PARAMS + RETUNE_PARAMS + GUARD_PARAMS + ESTIMATE_NODE_PARAMS
@@ -499,20 +451,22 @@ class WrongNetworkGuard:
     :meth:`check` returns None while they agree (or while N, C, Tp are not all live:
     an estimate that is not live proves nothing), else a :class:`GuardFinding`, whose
     ``new`` is true the first time for a told network and set of disagreeing
-    quantities (again after an agreement).  The certificate is computed when the
-    finding is new, or when the estimate has moved by ``recheck`` since.
+    quantities (again after an agreement, and after new live gains: :meth:`set_certifier`).
+    The certificate is computed when the finding is new, or when the estimate has moved by
+    ``recheck`` since.
     """
 
     def __init__(self, settings: GuardSettings | None = None, certify: Certifier | None = None,
                  recheck: float = _SPECS["retune.recheck"].default) -> None:
         self.settings = settings if settings is not None else GuardSettings()
         self._cert = _CertificateCache(certify)
-        self._recheck = float(recheck)
+        self.recheck = float(recheck)
         self._reported: tuple | None = None
 
     def set_certifier(self, certify: Certifier | None) -> None:
-        """New live gains: their certifier (the next finding is certified again)."""
+        """New live gains: their certifier (the next finding is certified again, and new)."""
         self._cert = _CertificateCache(certify, self._cert.calls)
+        self._reported = None
 
     @property
     def certificate_checks(self) -> int:
@@ -534,6 +488,6 @@ class WrongNetworkGuard:
         key = (told.N, told.C, told.Tp, q0, disagree)
         new = key != self._reported
         self._reported = key
-        cert = self._cert.get(net, told, q0, self._recheck)
+        cert = self._cert.get(net, told, q0, self.recheck)
         intervals = {q: (getattr(estimate, q).low, getattr(estimate, q).high) for q in QUANTITIES}
         return GuardFinding(told, net, intervals, disagree, dev, cert, new, estimate.t)

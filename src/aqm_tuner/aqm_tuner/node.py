@@ -38,7 +38,19 @@ restart) is :class:`aqm_tuner.push.PushBookkeeping`.
   controller comes back with its start-up gains).
 - ``~/result`` (diagnostic_msgs/DiagnosticArray, latched) says the newest
   generation, its state (designing/designed/failed), its design as one JSON
-  value, whether the controller confirmed it (:func:`aqm_tuner.push.result_values`).
+  value, whether the controller confirmed it, why it was asked for and for which
+  network, and the wrong-network guard's finding (:func:`aqm_tuner.push.result_values`).
+
+- Self-tuning (issue 17, :class:`aqm_tuner.selftune.SelfTuner`): the plant's
+  ``<plant_node>/telemetry`` feeds the online estimate (its own callback group; one
+  estimator update per sample), published on ``~/network_estimate`` every
+  ``network_estimate_period`` of telemetry time (WARN while N, C or Tp is not live).
+  Every ``retune.period`` a worker thread of its own runs the wrong-network guard (it
+  logs a warning naming both networks and the gains' certificate on the estimated one)
+  and, with ``adapt`` on, the retune policy; a retune is a normal design request
+  (same certificate, push and result) for the estimated network, the parameters N, C,
+  Tp keep what the user told.  With ``hold_plant`` (lockstep) the plant is held at each
+  decision's sample (its ``pause_at``) until that decision's push is live.
 
 SIGINT never waits for a design: the worker is a daemon thread whose result is
 discarded once the node closes.
@@ -46,12 +58,15 @@ discarded once the node closes.
 
 from __future__ import annotations
 
+import contextlib
+import queue
 import threading
 import time
 from typing import Any, Mapping
 
 import rclpy.logging
-from rclpy.callback_groups import ReentrantCallbackGroup
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -60,15 +75,23 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 
-from aqm_common.interfaces import RETUNE_SERVICE, TUNER_NODE, TUNING_RESULT_TOPIC
-from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, quiet_on_shutdown,
-                            run_node)
+from aqm_common.interfaces import (NETWORK_ESTIMATE_TOPIC, PLANT_TELEMETRY_TOPIC, RETUNE_SERVICE,
+                                   TUNER_NODE, TUNING_RESULT_TOPIC, diagnostic_values)
+from aqm_common.jsonutil import dumps
+from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, loop_qos,
+                            quiet_on_shutdown, run_node, time_ns)
+from aqm_common.timeutil import ns_to_sec
 
 from . import params as tuner_params
+from .adapt import ADAPT_PARAMS, check_adapt_values
 from .params import DESIGN_KEYS, TUNER_PARAMS, controller_values, design_inputs
 from .push import (DESIGNED, FAILED, NETWORK_KEYS, DesignJob, Push, PushBookkeeping, adopted_network,
                    busy_message, design_network, result_values)
 from .report import design_summary, design_table
+from .selftune import SelfTuner, told_network
+
+#: the self-tuning parameters (a change reconfigures the estimate, the policy, the guard)
+ADAPT_KEYS = frozenset(s.name for s in ADAPT_PARAMS)
 
 #: requests the retune service's queue holds (rclpy's default service QoS: 10)
 RETUNE_QUEUE_DEPTH = 1000
@@ -100,6 +123,8 @@ class TunerNode(Node):
         #: the newest design accepted (``DesignResult.to_dict()``; superseded and failed
         #: designs are not): the next design's warm start
         self._previous: dict | None = None
+        #: the wrong-network guard's newest finding (``GuardFinding.to_dict()``; None: agree)
+        self._guard: dict | None = None
 
         # reentrant: a call while another waits for its design is answered at once (busy)
         self._service_group = ReentrantCallbackGroup()
@@ -112,6 +137,7 @@ class TunerNode(Node):
                                                 callback_group=self._io_group)
         self._result_pub = DiagnosticPublisher(self, TUNING_RESULT_TOPIC, self.get_fully_qualified_name(),
                                                qos=latched_qos())
+        self._start_self_tuning()
         # the default service QoS keeps the last 10 requests: a burst of 50 concurrent calls lost
         # 40 of them before any callback ran (issue 18, defect 5); a deep queue keeps every
         # call, and each is answered (busy at once while another call's design runs)
@@ -130,16 +156,136 @@ class TunerNode(Node):
             f"`ros2 service call {self.get_fully_qualified_name()}/retune std_srvs/srv/Trigger`")
 
     def _controller_name(self) -> str:
-        name = self.params["controller_node"]
+        return self._node_name(self.params["controller_node"])
+
+    def _node_name(self, name: str) -> str:
+        """A node's fully qualified name (relative names resolve in the tuner's namespace)."""
         if name.startswith("/"):
             return name
         ns = self.get_namespace().rstrip("/")
         return f"{ns}/{name}"
 
+    # -------------------------------------------------------- self-tuning
+    def _start_self_tuning(self) -> None:
+        """The online estimate from the plant's telemetry, ``~/network_estimate``, and the
+        worker that runs the guard and the retune policy (the module docstring)."""
+        v = self.params.values
+        self._st_lock = threading.Lock()        # the SelfTuner (estimate, schedule, policy, guard)
+        self.selftune = SelfTuner(v)
+        self._plant = self._node_name(v["plant_node"])
+        self._estimate_pub = DiagnosticPublisher(self, NETWORK_ESTIMATE_TOPIC, self.get_fully_qualified_name())
+        self._next_estimate_ns = 0
+        self._last_stamp: int | None = None
+        self._sample_ns = 0                     # the telemetry's period, from its stamps
+        self._missed_logged = False
+        self._decisions: queue.Queue = queue.Queue(maxsize=1)
+        self._plant_client = (AsyncParameterClient(self, self._plant, callback_group=self._io_group)
+                              if v["hold_plant"] else None)
+        topic = f"{self._plant}/{PLANT_TELEMETRY_TOPIC[2:]}"
+        self._telemetry_sub = self.create_subscription(
+            DiagnosticArray, topic, quiet_on_shutdown(self, self._on_telemetry), loop_qos(),
+            callback_group=MutuallyExclusiveCallbackGroup())
+        self._adapt_worker = threading.Thread(target=self._adapt_loop, name="aqm_tuner-adapt", daemon=True)
+        self._adapt_worker.start()
+
+    def _on_telemetry(self, msg) -> None:
+        """One plant sample: the estimate, ``~/network_estimate`` when due, a decision when due."""
+        stamp = time_ns(msg.header.stamp)
+        values = diagnostic_values(msg)
+        if self._last_stamp is None and values.get("samples", 1.0) > 1.0 and not self._missed_logged:
+            self._missed_logged = True
+            self.get_logger().warning(
+                f"the first telemetry sample received is the plant's sample {values['samples']:.0f} "
+                f"(t = {ns_to_sec(stamp):g} s): the estimate starts there")
+        with self._st_lock:
+            est = self.selftune.observe(values)
+            if self._last_stamp is not None and stamp > self._last_stamp:
+                self._sample_ns = stamp - self._last_stamp
+            self._last_stamp = stamp
+            # the decision due before the next sample (the plant holds that one, with hold_plant)
+            due = self._sample_ns > 0 and self.selftune.due(stamp + self._sample_ns)
+        if stamp >= self._next_estimate_ns:
+            period = self.params["network_estimate_period"]
+            self._next_estimate_ns = stamp + int(round(period * 1e9))
+            not_live = est.not_live()
+            self._estimate_pub.publish(stamp, est.values(), est.summary(), _WARN if not_live else _OK)
+        if due:
+            try:
+                self._decisions.get_nowait()          # only the newest decision is made
+            except queue.Empty:
+                pass
+            self._decisions.put_nowait(stamp + self._sample_ns)
+
+    def _adapt_loop(self) -> None:
+        """The guard and the retune policy, one decision at a time (a certificate costs tens of ms)."""
+        while True:
+            t_ns = self._decisions.get()
+            if t_ns is None or self._closing:
+                return
+            try:
+                self._decide(t_ns)
+            except Exception as exc:  # noqa: BLE001 - the worker must survive any failure
+                if self._closing or not self.context.ok():
+                    return
+                self.get_logger().error(f"self-tuning decision at t = {ns_to_sec(t_ns):g} s failed: "
+                                        f"{type(exc).__name__}: {exc}")
+                self._release_plant()
+
+    def _decide(self, t_ns: int) -> None:
+        values = dict(self.params.values)
+        with self._st_lock:
+            d = self.selftune.decide(told_network(values), values["q0"], t_ns)
+        if d.finding is not None:
+            if d.finding.new:
+                self.get_logger().warning(f"wrong network? {d.finding.message()}")
+            self._guard = d.finding.to_dict()
+            self._publish()
+        elif self._guard is not None and d.estimate is not None and d.estimate.live:
+            self.get_logger().info(f"the estimated network agrees again with the told one "
+                                   f"({d.estimate.network})")
+            self._guard = None
+            self._publish()
+        if d.retunes:
+            self.get_logger().info(d.why())
+            job = self._request(d.request_values(values), d.why())
+            outcome = self.book.wait_settled(job.generation, self.params["push_timeout"])
+            if not outcome.success:
+                with self._st_lock:
+                    self.selftune.failed()
+                self.get_logger().error(f"adaptive retune (generation {job.generation}) did not go "
+                                        f"live: {outcome.reason}; the controller keeps its gains")
+        self._release_plant()
+
+    def _release_plant(self) -> None:
+        """With ``hold_plant``: let the plant go on, and hold it again at the next decision."""
+        if self._plant_client is None or self._closing:
+            return
+        with self._st_lock:
+            at = self.selftune.next_time
+        self._plant_client.set_parameters(
+            [Parameter("paused", value=False), Parameter("pause_at", value=float(at))],
+            callback=quiet_on_shutdown(self, self._on_released))
+
+    def _on_released(self, future) -> None:
+        try:
+            results = future.result().results
+        except Exception as exc:  # the plant went away mid-call
+            self.get_logger().error(f"could not release the plant {self._plant}: {exc}")
+            return
+        bad = [r.reason for r in results if not r.successful]
+        if bad:
+            self.get_logger().error(f"could not release the plant {self._plant}: {'; '.join(bad)}")
+
     # ------------------------------------------------------------ requests
     def _check(self, candidate: Mapping[str, Any], changed: Mapping[str, Any]) -> str | None:
-        """Parameter veto, cheap: invalid loops and networks without equilibrium (no design)."""
+        """Parameter veto, cheap: invalid loops and networks without equilibrium (no design),
+        self-tuning values that do not fit together or the telemetry's period."""
         if not any(k in DESIGN_KEYS for k in changed):
+            if any(k in ADAPT_KEYS for k in changed):
+                reason = check_adapt_values(candidate, float(candidate["sample_period"]))
+                if reason and self._running and not self._closing:
+                    self.get_logger().warning(f"refused: {reason}")
+                return reason
             return None
         reason = tuner_params.check(candidate, changed)
         if reason and self._running and not self._closing:
@@ -148,6 +294,12 @@ class TunerNode(Node):
         return reason
 
     def _apply(self, changed: Mapping[str, Any]) -> None:
+        if self._running and any(k in ADAPT_KEYS for k in changed):
+            with self._st_lock:
+                self.selftune.reconfigure(self.params.values)
+            if "adapt" in changed:
+                self.get_logger().info("self-tuning " + ("on: retunes from the network estimate"
+                                                         if changed["adapt"] else "off"))
         if "auto_push" in changed:
             self.book.auto_push = changed["auto_push"]
         if "watch_period" in changed:
@@ -200,6 +352,8 @@ class TunerNode(Node):
                                        "superseded: discarded")
                 continue
             self._previous = result
+            with self._st_lock:
+                self.selftune.designed(result, job.values)
             try:
                 self._try_push()
                 self._publish()
@@ -340,7 +494,8 @@ class TunerNode(Node):
                 level, text = _ERROR, f"design failed: {status.design_error}; the controller keeps its gains"
             else:
                 level, text = _OK, f"designing generation {status.generation} ({status.why})"
-            self._result_pub.publish(self.get_clock().now().nanoseconds, result_values(status), text, level)
+            values = {**result_values(status), "guard": dumps(self._guard)}
+            self._result_pub.publish(self.get_clock().now().nanoseconds, values, text, level)
 
     # ------------------------------------------------------------- service
     def _on_retune(self, request, response):
@@ -369,6 +524,13 @@ class TunerNode(Node):
         A design that is running is abandoned (the worker is a daemon thread).
         """
         self._closing = True
+        while True:                                 # stop the self-tuning worker
+            try:
+                self._decisions.put_nowait(None)
+                break
+            except queue.Full:
+                with contextlib.suppress(queue.Empty):
+                    self._decisions.get_nowait()
         running = self.book.running
         if running is not None:
             # not the node's logger: its /rosout publisher is gone with the context

@@ -16,6 +16,7 @@ from typing import Any, Mapping
 from aqm_common.params import ParamSpec
 from aqm_pid_controller.params import SPECS as _CONTROLLER_SPECS
 
+from .adapt import ADAPT_PARAMS, check_adapt_values
 from .cost import DEFAULT_W1, DEFAULT_W2
 from .linear_model import DOMAIN
 from .noise import NOISE_RMS_MAX, NOISE_WEIGHT, NOISE_WEIGHT_MAX
@@ -100,6 +101,9 @@ TUNER_PARAMS = [
     ParamSpec("push_timeout", 5.0, "how long a push may take before it counts as failed",
               "s (wall)", min=0.1, max=120.0),
 ]
+#: self-tuning (issue 17): the online estimate, the retune policy, the wrong-network guard and
+#: their wiring (aqm_tuner.adapt; docs/tuning.md section 17)
+TUNER_PARAMS += ADAPT_PARAMS
 
 
 def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None) -> str | None:
@@ -150,7 +154,8 @@ def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None
                         f"{md.sigma:.6g} 1/s, the best decay rate any PID reaches for this network")
     except (ValueError, ArithmeticError) as exc:
         return str(exc)
-    return None
+    # the self-tuning values (aqm_tuner.adapt): each in range, the windows fit the sample period
+    return check_adapt_values(candidate, float(candidate["sample_period"]))
 
 
 def plant_description(values: Mapping[str, Any]):

@@ -462,13 +462,15 @@ def result_values(status: Status) -> dict[str, Any]:
     """The key/values of the tuner's result message (``~/result``, one DiagnosticStatus).
 
     ``generation`` and ``pushed`` (0/1) are numbers; ``state``, ``push_error`` and
-    ``design_error`` text; ``design`` the design of ``generation`` as one JSON value
-    (:func:`aqm_common.jsonutil.dumps` of ``DesignResult.to_dict()``: NaN is null,
-    infinities are "inf"), ``null`` unless ``state`` is ``designed``.
+    ``design_error`` text; ``why`` the request (``start-up``, ``parameter change N=40.0``,
+    ``adaptive retune (band) for the estimated network N = 60, ...``); ``design`` the design
+    of ``generation`` as one JSON value (:func:`aqm_common.jsonutil.dumps` of
+    ``DesignResult.to_dict()``: NaN is null, infinities are "inf"; its ``operating_point``
+    names the network it was made for), ``null`` unless ``state`` is ``designed``.
     """
     return {"generation": float(status.generation), "state": status.state,
             "pushed": float(status.pushed), "push_error": status.push_error,
-            "design_error": status.design_error, "design": dumps(status.design)}
+            "design_error": status.design_error, "why": status.why, "design": dumps(status.design)}
 
 
 def design_from_result(values: Mapping[str, Any]) -> dict[str, Any] | None:

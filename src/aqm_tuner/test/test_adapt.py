@@ -17,9 +17,10 @@ from hypothesis import strategies as st
 from aqm_common.params import ParameterError, defaults
 from aqm_tuner.adapt import (ADAPT_PARAMS, GUARD_PARAMS, RETUNE_PARAMS, GainCertificate, GuardSettings,
                              RetunePolicy, RetuneSettings, WrongNetworkGuard, check_adapt_values,
-                             deviations, gain_certifier)
+                             deviations)
 from aqm_tuner.estimator import HELD, LIVE, Estimate, Network, NetworkEstimate
 from aqm_tuner.params import TUNER_PARAMS
+from aqm_tuner.selftune import gain_certifier
 
 
 def _fields(cls):
@@ -249,14 +250,14 @@ def test_bad_thresholds_are_refused_naming_value_and_range(cls, kwargs, text):
 
 
 def test_the_specs_fit_the_tuners_table_and_yaml():
-    """Phase 2 registers ADAPT_PARAMS beside TUNER_PARAMS: no name twice, no scalar that is
-    also a group (``adapt`` and ``adapt.x`` cannot both be written in a parameter file), the
-    defaults pass the cross-check at the tuner's sample period."""
+    """The tuner registers ADAPT_PARAMS in TUNER_PARAMS (phase 2): no name twice, no scalar
+    that is also a group (``adapt`` and ``adapt.x`` cannot both be written in a parameter
+    file), the defaults pass the cross-check at the tuner's sample period."""
     names = [s.name for s in ADAPT_PARAMS]
-    tuner = {s.name for s in TUNER_PARAMS}
-    assert len(set(names)) == len(names) and not set(names) & tuner
-    groups = {n.split(".", 1)[0] for n in names if "." in n} | {n.split(".", 1)[0] for n in tuner if "." in n}
-    assert not groups & (set(names) | tuner)
+    every = [s.name for s in TUNER_PARAMS]
+    assert len(set(every)) == len(every) and set(names) <= set(every)
+    groups = {n.split(".", 1)[0] for n in every if "." in n}
+    assert not groups & set(every)
     assert check_adapt_values(defaults(ADAPT_PARAMS), 0.01) is None
     assert "network_estimate_period = -1.0 is out of range: must be in [0, 60]" in \
         check_adapt_values({"network_estimate_period": -1.0}, 0.01)
