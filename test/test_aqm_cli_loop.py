@@ -55,6 +55,8 @@ def bad_files(tmp_path):
     (["--config", "{d}/binary.yaml"], "is a binary file"),
     (["--config", "{d}/tuner_n.yaml"], "N = 1e+308"),
     (["--duration", "0.001"], "duration = 0.001 s is out of range"),
+    (["--set", "aqm_tuner.retune.band_N=0"], "retune.band_N = 0.0 is out of range: must be in (0, 10]"),
+    (["--adapt", "--retune-at", "5", "--N", "60"], "--retune-at with the tuner's adapt = true"),
 ])
 def test_bad_input_is_refused_before_anything_starts(tmp_path, bad_files, args, text):
     for verb in ("simulate", "run"):
@@ -108,6 +110,54 @@ def test_run_json(ros_env, tmp_path):
         assert canonical(got["design"]) == canonical(want["design"])
     assert canonical(summary["design"]) == canonical(ref["design"])
     assert isinstance(doc["design"]["stable"], bool) and isinstance(doc["design"]["r1_range"], list)
+
+
+#: the step scenario (config/steps.yaml) compressed: N 40 -> 60 at 6 s, C 250 -> 400 at 14 s,
+#: Tp 0.3 -> 0.5 at 22 s, 30 s in all; the tuner is told the first network
+SHORT_STEPS = ["--config", "steps.yaml", "--duration", "30", "--set", "aqm_plant.step_N_times=[6.0]",
+               "--set", "aqm_plant.step_C_times=[14.0]", "--set", "aqm_plant.step_Tp_times=[22.0]"]
+
+
+@pytest.mark.ros
+def test_run_adapt_retunes_by_itself_and_equals_the_in_process_loop(ros_env, tmp_path):
+    """Issue 17: `aqm run --adapt` on the step scenario: the tuner estimates the network from the
+    plant's telemetry and retunes by itself once per step; the recording holds the estimates
+    (~/network_estimate), every retune's result naming its estimated network, and the gains
+    going live; holding the lockstep plant at each decision, the ROS loop equals the
+    in-process adaptive loop bit for bit (q, the designs, the estimates)."""
+    import numpy as np
+
+    from aqm_bringup.closed_loop import simulate
+    from aqm_bringup.stack_config import find_config, load_stack_config
+
+    out = aqm(["run", *SHORT_STEPS, "--adapt", "--json", "--no-plot", "--out", str(tmp_path),
+               "--domain-id", ros_env["ROS_DOMAIN_ID"]], env=ros_env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    doc = strict_loads(out.stdout)
+    assert doc["samples_recorded"] == 3000 and doc["max_abs_dq_vs_simulate"] == 0.0
+    designs = doc["designs"]
+    assert [d["why"].split(" (")[0] for d in designs] == ["start-up"] + ["adaptive retune"] * 3
+    truth = [(40.0, 250.0, 0.3), (60.0, 250.0, 0.3), (60.0, 400.0, 0.3), (60.0, 400.0, 0.5)]
+    for d, net, step in zip(designs, truth, (0.0, 6.0, 14.0, 22.0)):
+        op = d["design"]["operating_point"]
+        assert (op["N"], op["C"]) == pytest.approx(net[:2], rel=0.05) and op["Tp"] == pytest.approx(net[2], rel=0.12)
+        assert step <= d["live_from"] <= step + 5.0 and d["live_from"] == pytest.approx(d["seen_at"], abs=0.011)
+        if step:
+            assert f"N = {op['N']:.4g}, C = {op['C']:.4g} packets/s, Tp = {op['Tp']:.4g} s" in d["why"]
+    trace = trace_from_mcap(doc["outputs"]["recording"])
+    assert trace.counts["/aqm_tuner/network_estimate"] == 300        # every 0.1 s
+    config = load_stack_config(find_config("steps.yaml"), {
+        "aqm_plant": {"duration": 30.0, "step_N_times": [6.0], "step_C_times": [14.0],
+                      "step_Tp_times": [22.0]}, "aqm_tuner": {"adapt": True}})
+    ref = simulate(config).trace
+    assert np.array_equal(ref["q"], trace["q"]) and np.array_equal(ref["ctl.kp"], trace["ctl.kp"])
+    assert [d[1]["gains"] for d in ref.designs] == [d["design"]["gains"] for d in designs]
+    have = np.isfinite(trace["est.t"])                                # the rows with an estimate
+    assert have.sum() == 300 and np.array_equal(trace["est.t"][have], trace["t"][have])
+    for k in ("N", "C", "Tp", "N_se", "Tp_state"):
+        assert np.array_equal(trace["est." + k][have], ref["est." + k][have], equal_nan=True), k
+    last = np.flatnonzero(have)[-1]
+    assert trace["est.N"][last] == pytest.approx(60.0, rel=0.02) and trace["est.Tp"][last] == pytest.approx(0.5, rel=0.02)
 
 
 @pytest.mark.ros

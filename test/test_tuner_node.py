@@ -258,6 +258,9 @@ def test_designs_run_in_the_worker(ros_env, tmp_path):
     ({"N": 1e308}, "N = 1e+308"),
     ({"gain_factor": 0.0}, "gain_factor = 0.0 is out of range: must be in [0.1, 10]"),
     ({"noise_rms": 5.0, "sample_period": 0.0}, "noise_rms = 5.0 needs a digital loop"),
+    # self-tuning thresholds (issue 17)
+    ({"retune.hysteresis": 1.0}, "retune.hysteresis = 1.0 is out of range: must be in [0, 1)"),
+    ({"estimate.signal_tc": 0.01}, "estimate.signal_tc = 0.01 s is out of range: must be >= 2 sample periods"),
 ])
 def test_refused_start_up(ros_env, tmp_path, params, text):
     tuner = start_node("aqm_tuner", ros_env, tmp_path, params=params)
@@ -351,5 +354,54 @@ def test_a_restarted_tuner_adopts_the_network_retuned_at_run_time(ros_env, tmp_p
                 {"design_network": [40.0, 300.0, 0.2, 100.0]}
             assert "N=40.0" in tuner.output()
         finally:
+            assert tuner.stop() == 0, tuner.output()
+            assert ctl.stop() == 0
+
+
+def test_the_guard_warns_when_the_told_network_is_wrong(ros_env, tmp_path):
+    """Issue 17: on a running loop whose network is (40, 250, 0.3) (a lockstep fluid plant),
+    `ros2 param set /aqm_tuner Tp 0` is accepted and designed; then the tuner's online estimate
+    (from the plant's telemetry) disagrees with the told network, and the tuner warns, naming
+    both networks and the certificate of the gains designed for Tp = 0 on the estimated one
+    (not certified stable there), and its result carries the finding as ``guard``.  Bad
+    self-tuning thresholds are refused naming the range; adapt itself is off: no retune."""
+    import json
+
+    net = {"N": 40.0, "C": 250.0, "Tp": 0.3}
+    with Probe(ros_env) as probe:
+        probe.subscribe("/aqm_tuner/network_estimate", DiagnosticArray)
+        results = Results(probe)
+        ctl = start_node("aqm_pid_controller", ros_env, tmp_path, params={"use_sim_time": True})
+        tuner = start_node("aqm_tuner", ros_env, tmp_path, params={**net, "q0": 100.0})
+        plant = start_node("aqm_plant", ros_env, tmp_path,
+                           params={**net, "real_time_factor": 0.0, "duration": 0.0})
+        try:
+            def live():
+                got = probe.snapshot("/aqm_tuner/network_estimate")
+                v = diagnostic_values(got[-1]) if got else {}
+                return all(v.get(f"{q}_state") == 1.0 for q in ("N", "C", "Tp"))
+            assert wait_until(live, START), tuner.output()
+            est = diagnostic_values(probe.snapshot("/aqm_tuner/network_estimate")[-1])
+            assert est["N"] == pytest.approx(40.0, rel=0.05) and est["C"] == pytest.approx(250.0, rel=0.01)
+            assert est["Tp"] == pytest.approx(0.3, rel=0.02)
+            assert "wrong network" not in tuner.output()       # the told network is the real one
+            # refused thresholds name the range; nothing changes
+            for name, value, text in (("retune.band_N", 0.0, "must be in (0, 10]"),
+                                      ("estimate.delay_tc", 0.015, "must be >= 2 sample periods")):
+                res = probe.set_parameters("/aqm_tuner", {name: value})[0]
+                assert not res.successful and f"{name} = {value!r}" in res.reason and text in res.reason
+            assert probe.set_parameters("/aqm_tuner", {"Tp": 0})[0].successful   # as `ros2 param set` sends it
+            assert wait_until(lambda: "NOT certified stable" in tuner.output(), START), tuner.output()
+            line = next(x for x in tuner.output().splitlines() if "NOT certified stable" in x)
+            assert "[WARN]" in line and "(N = 40, C = 250 packets/s, Tp = 0 s)" in line
+            assert re.search(r"Tp = 0\.(29\d*|30?\d*|31\d*) \[", line) and "in Tp" in line
+            assert re.search(r"spectral abscissa \+0\.\d+ 1/s", line), line
+            assert wait_until(lambda: json.loads((results.latest() or {}).get("guard", "null") or "null"), 10)
+            guard = json.loads(results.latest()["guard"])
+            assert guard["told"]["Tp"] == 0.0 and guard["disagree"] == ["Tp"]
+            assert guard["certificate"]["stable"] is False and guard["certificate"]["spectral_abscissa"] > 0
+            assert "adaptive retune" not in tuner.output()
+        finally:
+            assert plant.stop() in (0, -2, 130), plant.output()
             assert tuner.stop() == 0, tuner.output()
             assert ctl.stop() == 0
