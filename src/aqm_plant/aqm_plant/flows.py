@@ -116,15 +116,12 @@ class FlowModel(QueueModel):
                  W_max: float = 1000.0, Tp_spread: float = 0.0,
                  rng: np.random.Generator | None = None, once_per_rtt: bool = False,
                  whole_packets: bool = False, timeouts: bool = False, red_spacing: bool = False,
-                 min_rto: float = 1.0, drop_above: float = 1.0, flows_window: float = 2.0) -> None:
+                 min_rto: float = 1.0, drop_above: float = 1.0) -> None:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.Tp_spread = float(Tp_spread)
         self.once_per_rtt, self.whole_packets = bool(once_per_rtt), bool(whole_packets)
         self.timeouts_on, self.red_spacing = bool(timeouts), bool(red_spacing)
         self.min_rto, self.drop_above = float(min_rto), float(drop_above)
-        self.flows_window = float(flows_window)
-        #: (step, flows) of the run-time decreases of N: flows a router saw until then
-        self._removed: list[tuple[int, int]] = []
         #: the plain model: the original vectorised loop (bit for bit as before the switches)
         self._plain = not (self.once_per_rtt or self.whole_packets or self.timeouts_on or self.red_spacing
                            or self.drop_above < 1.0)
@@ -216,7 +213,6 @@ class FlowModel(QueueModel):
             self.ssthresh = np.concatenate([self.ssthresh, np.zeros(extra)])
             self.idle_since = np.concatenate([self.idle_since, np.zeros(extra, dtype=np.int64)])
         elif n_new < n:
-            self._removed.append((self.k, n - n_new))
             self.W, self.u, self.E = self.W[:n_new], self.u[:n_new], self.E[:n_new]
             self.hold, self.rto_at = self.hold[:n_new], self.rto_at[:n_new]
             self.backoff, self.ssthresh = self.backoff[:n_new], self.ssthresh[:n_new]
@@ -246,21 +242,14 @@ class FlowModel(QueueModel):
     def mean_window(self) -> float:
         return float(self.W.mean())
 
-    def flows_seen(self, window: float | None = None) -> float:
-        """Flows that sent a packet to the router in the last ``window`` seconds (default
-        ``flows_window``) [flows]: what a router counting 5-tuples sees.  Every flow sends
-        all the time (W >= 1) except one waiting for its retransmission timer, which is not
-        seen once it has waited longer than the window; a flow removed by a decrease of N
-        within the window was seen."""
-        steps = max(1, int(round((self.flows_window if window is None else window) / self.dt)))
-        cut = self.k - steps
-        removed = self._removed
-        while removed and removed[0][0] <= cut:
-            removed.pop(0)
-        n = self.n + sum(c for _, c in removed)
-        if self.timeouts_on:
-            n -= int(np.count_nonzero((self.rto_at >= 0) & (self.idle_since <= cut)))
-        return float(n)
+    def flows_open(self, window: float) -> float:
+        """Flows open at the router now, as its connection tracking counts them [flows]: every
+        flow (W >= 1: it sends all the time) but those that have waited for their
+        retransmission timer longer than ``window`` [s] (silent that long: gone)."""
+        if not self.timeouts_on:
+            return float(self.n)
+        cut = self.k - max(1, int(round(window / self.dt)))
+        return float(self.n - np.count_nonzero((self.rto_at >= 0) & (self.idle_since <= cut)))
 
     def propagation_delay(self) -> float:
         """The round trip without queueing of the packets acknowledged now [s]: the flows'

@@ -305,7 +305,7 @@ struct PlantConfig
     bool cubic = false;             // congestion control: NewReno (false) or Cubic (true)
     bool ecn = true;
     double drop_above = 1.0;        // p above this: drop instead of mark
-    double flows_window = 2.0;      // FlowsSeen(): flows with an arrival at the router in this window [s]
+    double flows_window = 2.0;      // FlowsSeen(): the flows open at the router, averaged over this window [s]
     double access_ratio = 100.0;    // access and reverse links run this many times faster than C
     uint32_t seed = 0;              // ns-3 run number
     std::vector<double> start_times; // [s], one per initial flow
@@ -324,7 +324,7 @@ class Plant
     {
         m_cfg = cfg;
         m_counters = Counters();
-        m_lastSeen.clear();
+        m_flowSeen.clear();
         RngSeedManager::SetSeed(1);
         RngSeedManager::SetRun(cfg.seed + 1);
         Config::SetDefault("ns3::TcpSocket::SegmentSize", UintegerValue(cfg.mss));
@@ -502,16 +502,29 @@ class Plant
 
     uint32_t ActiveFlows() const { return static_cast<uint32_t>(m_active.size()); }
 
-    // distinct flows (the queue disc item's 5-tuple hash, as a flow-aware router keys them) with
-    // a packet arriving at the router in the last flows_window seconds: what a router can count
-    uint32_t FlowsSeen()
+    // the flows open at the router, time-averaged over the last flows_window seconds, as a
+    // router's connection tracking knows them: a flow (the queue disc item's 5-tuple hash, as a
+    // flow-aware router keys its flows) is open from its first packet to its FIN or RST, or to its
+    // last packet once it has been silent for the whole window
+    double FlowsSeen()
     {
-        int64_t cut = Simulator::Now().GetNanoSeconds() - std::llround(m_cfg.flows_window * 1e9);
-        for (auto it = m_lastSeen.begin(); it != m_lastSeen.end();)
+        int64_t now = Simulator::Now().GetNanoSeconds();
+        int64_t w = std::llround(m_cfg.flows_window * 1e9);
+        int64_t cut = now - w;
+        double open = 0.0;
+        for (auto it = m_flowSeen.begin(); it != m_flowSeen.end();)
         {
-            it = it->second <= cut ? m_lastSeen.erase(it) : std::next(it);
+            const FlowSeen& f = it->second;
+            int64_t end = f.closed >= 0 ? f.closed : (now - f.last < w ? now : f.last);
+            if (end <= cut)
+            {
+                it = m_flowSeen.erase(it);
+                continue;
+            }
+            open += static_cast<double>(end - std::max(f.first, cut));
+            ++it;
         }
-        return static_cast<uint32_t>(m_lastSeen.size());
+        return w > 0 ? open / static_cast<double>(w) : 0.0;
     }
 
     const Counters& GetCounters() const { return m_counters; }
@@ -549,7 +562,7 @@ class Plant
         m_active.clear();
         m_started.clear();
         m_listen = nullptr;
-        m_lastSeen.clear();
+        m_flowSeen.clear();
         Simulator::Destroy();
     }
 
@@ -684,14 +697,42 @@ class Plant
     void OnEnqueue(Ptr<const QueueDiscItem> item)
     {
         m_counters.arrivals++;
-        m_lastSeen[item->Hash(0)] = Simulator::Now().GetNanoSeconds();
+        Seen(item);
         m_arrivalTimes.push_back(Simulator::Now());
+    }
+
+    // a packet of a flow arrives at the router (queued or dropped): FlowsSeen's flow table
+    void Seen(Ptr<const QueueDiscItem> item)
+    {
+        int64_t now = Simulator::Now().GetNanoSeconds();
+        TcpHeader tcp;
+        uint8_t flags = item->GetPacket()->PeekHeader(tcp) ? tcp.GetFlags() : 0;
+        auto [it, fresh] = m_flowSeen.try_emplace(item->Hash(0));
+        FlowSeen& f = it->second;
+        if (!fresh && f.closed >= 0)
+        {
+            if (!(flags & TcpHeader::SYN))
+            {
+                return;                    // a straggler of a closed flow (in flight at its RST)
+            }
+            fresh = true;                  // a new connection on the same 5-tuple
+        }
+        if (fresh)
+        {
+            f.first = now;
+            f.closed = -1;
+        }
+        f.last = now;
+        if (flags & (TcpHeader::FIN | TcpHeader::RST))
+        {
+            f.closed = now;
+        }
     }
 
     void OnDrop(Ptr<const QueueDiscItem> item, const char*)
     {
         m_counters.arrivals++;
-        m_lastSeen[item->Hash(0)] = Simulator::Now().GetNanoSeconds();
+        Seen(item);
         if (m_disc->GetNPackets() >= m_limit)
         {
             m_counters.overflow_drops++;
@@ -764,7 +805,13 @@ class Plant
     std::vector<Ptr<TcpSocketBase>> m_flows;
     std::vector<bool> m_started;
     std::vector<std::size_t> m_active; // indices into m_flows, in start order
-    std::unordered_map<uint32_t, int64_t> m_lastSeen; // flow hash -> its last arrival [ns]
+    struct FlowSeen
+    {
+        int64_t first = 0;   // its first packet [ns]
+        int64_t last = 0;    // its last packet [ns]
+        int64_t closed = -1; // its FIN or RST [ns] (-1: open)
+    };
+    std::unordered_map<uint32_t, FlowSeen> m_flowSeen; // flow hash -> FlowsSeen's record
     uint32_t m_discPackets = 0;
     uint32_t m_devicePackets = 0;
     Time m_lastChange{0};

@@ -126,10 +126,11 @@ PLANT_PARAMS: list[ParamSpec] = [
         "these); the TCP payload is packet_size - 54", "bytes", min=100, max=65535),
     _ro("packet_start_spread", 1.0, "packet and linux models: the initial flows start at uniform random times "
         "in [0, packet_start_spread]", "s", min=0.0),
-    _ro("flows_window", 2.0, "the telemetry's flows_seen counts the flows with a packet arriving at "
-        "the router in the last flows_window seconds (what a router counts by 5-tuple; longer than a "
-        "round trip, in which every flow sends; the fluid model reports N, the linux model its "
-        "established connections)", "s", min=0.0, min_exclusive=True, max=3600.0),
+    _ro("flows_window", 2.0, "the telemetry's flows_seen is the number of flows open at the router "
+        "(by 5-tuple, from the first packet to the FIN or RST, or until silent this long) averaged "
+        "over the last flows_window seconds (longer than a round trip, in which every flow sends; "
+        "the linux model reports its established connections)", "s", min=0.0, min_exclusive=True,
+        max=3600.0),
     # the Linux model (kernel TCP in network namespaces; docs/plant.md, "The Linux model")
     _ro("linux_tcp", "reno", "linux model: the senders' congestion control, set on each socket "
         "(TCP_CONGESTION)", choices=("reno", "cubic", "bbr")),
@@ -186,8 +187,7 @@ def flow_options(values: Mapping[str, Any]) -> dict[str, Any]:
     (and the router's ``packet_drop_above``)."""
     return dict(once_per_rtt=values["flows_once_per_rtt"], whole_packets=values["flows_whole_packets"],
                 timeouts=values["flows_timeouts"], min_rto=values["flows_min_rto"],
-                red_spacing=values["flows_red_spacing"], drop_above=values["packet_drop_above"],
-                flows_window=values["flows_window"])
+                red_spacing=values["flows_red_spacing"], drop_above=values["packet_drop_above"])
 
 
 def _whole_steps(name: str, seconds: float, dt_ns: int, dt: float) -> int:

@@ -17,7 +17,7 @@ code, which a model that marks packet by packet applies), ``N``, ``C``, ``Tp``,
 time the fluid leaving now entered the queue: :meth:`QueueModel.head_sojourn`) and
 ``served()`` (packets transmitted so far); for the online estimator (issue 17) also
 ``q_sum`` (the queue summed over the steps: its time average is a difference over the
-steps of a period), ``flows_seen(window)`` and ``propagation_delay()``.  The queue is held in
+steps of a period), ``flows_open(window)`` and ``propagation_delay()``.  The queue is held in
 [0, buffer]; what would exceed the buffer is dropped and counted, and the
 dropped fraction ``f`` of the arrivals joins the congestion signal:
 ``p' = p + (1 - p) f`` (a dropped packet tells its flow about congestion as a
@@ -235,9 +235,10 @@ class QueueModel:
         a = ring[(step - 1) % L]
         return (k - step + (b - left) / (b - a)) * self.dt
 
-    def flows_seen(self, window: float) -> float:
-        """Flows that sent a packet to the router in the last ``window`` seconds [flows]: N
-        (every flow of the fluid model sends all the time: its window is at least 1)."""
+    def flows_open(self, window: float) -> float:
+        """Flows open at the router now, as its connection tracking counts them [flows]: N
+        (every flow of the fluid model sends all the time: its window is at least 1).
+        ``window`` [s]: a flow silent that long counts as gone."""
         return self.N
 
     def propagation_delay(self) -> float:

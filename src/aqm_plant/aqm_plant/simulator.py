@@ -117,9 +117,15 @@ class PlantSimulator:
         self._busy_time = 0.0
         self._rtt_samples = 0.0
         self._rtt_sum = 0.0
-        #: (send time + its RTT, send time, RTT) at each period's middle: the RTT samples of
-        #: the packets acknowledged at a time t are those sent at s with s + R(s) = t
-        self._rtt_history: deque = deque()
+        #: the acknowledgements on their way, by the sample period in which they arrive:
+        #: period index -> [packets, their RTTs' sum] (a packet served at s is acknowledged at
+        #: s + R(s), whatever the order of the sends)
+        self._acks: dict[int, list[float]] = {}
+        self._acked = 0                  # the periods whose acknowledgements have arrived
+        #: the flows open at each sample of the last flows_window, and their sum
+        self._flows_window = max(1, int(round(v["flows_window"] / self._period_s)))
+        self._flows_open: deque = deque([self.model.flows_open(v["flows_window"])] if self._observed else [])
+        self._flows_sum = self._flows_open[0] if self._observed else 0.0
 
     # -- time ------------------------------------------------------------------------
     @property
@@ -259,28 +265,46 @@ class PlantSimulator:
 
         ``q_mean``: the mean of q over the period's dt steps; ``busy_time``: the time the
         link was busy (what it served over C); the passive RTT samples: one per packet
-        served, each the round trip R(s) = q(s)/C + Tp of a packet sent at s with
-        s + R(s) = the period's middle (R from the queue's mean at the periods' middles;
-        the per-flow model's Tp is its flows' Tp_i weighted by their rates).
+        served, taken when its acknowledgement arrives one round trip after it was sent, each
+        the round trip R(s) = q(s)/C + Tp of its send time s (the period's middle and mean
+        queue; the per-flow model's Tp is its flows' Tp_i weighted by their rates), the period's
+        packets acknowledged evenly over the period's length from t0 + R(s) on (t0 its start)
+        and counted in the periods that interval overlaps, pro rata (the order of arrival may
+        differ from the order of the sends when Tp falls faster than time passes); ``flows_seen``: the
+        flows open at the router (:meth:`~aqm_plant.router_queue.QueueModel.flows_open`) averaged
+        over the samples of the last ``flows_window``.
         """
         m = self.model
         self._q_mean = (m.q_sum - q_sum) / self.sample_steps
         self._busy_time += busy_s
-        mid = 0.5 * (ns_to_sec(t0_ns) + ns_to_sec(self.t_ns))
+        opened = self._flows_open
+        opened.append(m.flows_open(self.values["flows_window"]))
+        self._flows_sum += opened[-1]
+        if len(opened) > self._flows_window:
+            self._flows_sum -= opened.popleft()
         R = self._q_mean / m.C + m.propagation_delay()
         if R < R_MIN:
             R = R_MIN
-        hist = self._rtt_history
-        hist.append((mid + R, mid, R))
+        period = self.sample_period_ns
         if served > 0.0:
-            while len(hist) > 1 and hist[1][0] <= mid:
-                hist.popleft()
-            f0, s0, R0 = hist[0]
-            if len(hist) > 1 and f0 < mid:
-                f1, s1, R1 = hist[1]
-                R0 += (R1 - R0) * (mid - f0) / (f1 - f0)
-            self._rtt_samples += served
-            self._rtt_sum += served * R0
+            # sent evenly over [t0, t0 + period), acknowledged evenly over [t0 + R, t0 + R +
+            # period): split between the two periods that interval overlaps
+            first_ns = t0_ns + sec_to_ns(R)
+            due, into = divmod(first_ns, period)
+            share = served * (period - into) / period
+            for slot_index, n in ((due, share), (due + 1, served - share)):
+                if n > 0.0:
+                    slot = self._acks.setdefault(slot_index, [0.0, 0.0])
+                    slot[0] += n
+                    slot[1] += n * R
+        now = self.t_ns // period
+        acks = self._acks
+        while self._acked < now:
+            slot = acks.pop(self._acked, None)
+            self._acked += 1
+            if slot is not None:
+                self._rtt_samples += slot[0]
+                self._rtt_sum += slot[1]
 
     # -- outputs ---------------------------------------------------------------------
     def sample(self) -> dict[str, float]:
@@ -331,7 +355,7 @@ class PlantSimulator:
         }
         if self._observed:      # the estimator's keys (the packet and Linux models add theirs)
             out.update(q_mean=self._q_mean if self._period is not None else q, arrivals=m.arrived,
-                       busy_time=self._busy_time, flows_seen=m.flows_seen(self.values["flows_window"]),
+                       busy_time=self._busy_time, flows_seen=self._flows_sum / len(self._flows_open),
                        rtt_samples=self._rtt_samples, rtt_sum=self._rtt_sum)
         extra = getattr(m, "telemetry", None)   # the models' own keys
         if extra is not None:

@@ -46,13 +46,17 @@ def test_fluid_keys_follow_their_definitions():
     # q_mean of a period lies between the queue at its two ends (q is monotone over 10 ms here)
     lo, hi = np.minimum(out["q"][:-1], out["q"][1:]), np.maximum(out["q"][:-1], out["q"][1:])
     assert np.all((out["q_mean"][1:] >= lo - 0.05) & (out["q_mean"][1:] <= hi + 0.05))
-    # the RTT of the samples of a period is R(s) = q(s)/C + Tp one round trip back
+    # the RTT samples of a period: the packets served one round trip back, each with the round
+    # trip R(s) = q(s)/C + Tp of its send time (the queue changes slowly here: one send period)
     rtt = d("rtt_sum") / d("rtt_samples")
-    t = out["t"][1:] - 0.005
-    for k in (800, 1400, 1999 - 1):
-        s = t[k] - rtt[k]
-        q_s = np.interp(s, out["t"][1:] - 0.005, out["q_mean"][1:])
-        assert rtt[k] == pytest.approx(q_s / 250.0 + 0.3, rel=1e-4)
+    mid = out["t"][1:] - 0.005
+    for k in (800, 1400, 1998):
+        s = mid[k] - rtt[k]
+        q_s = np.interp(s, mid, out["q_mean"][1:])
+        assert rtt[k] == pytest.approx(q_s / 250.0 + 0.3, rel=1e-3)
+    # every packet served is acknowledged once, one round trip later
+    lag = int(round(0.72 / 0.01))
+    assert out["rtt_samples"][-1] == pytest.approx(out["served"][-1 - lag], rel=0.01)
 
 
 def test_per_flow_rtt_weights_the_flows_delays_by_their_rates():
@@ -60,26 +64,28 @@ def test_per_flow_rtt_weights_the_flows_delays_by_their_rates():
     mean of the flows' Tp_i: the short flows send (and are acknowledged) more."""
     out, sim = run({"model": "flows", "seed": 5, "Tp_spread": 0.4, "q_init": 100.0}, 1500)
     rtt = np.diff(out["rtt_sum"]) / np.diff(out["rtt_samples"])
+    assert np.all(np.isfinite(rtt[100:]))         # acknowledgements in every period after the first RTT
     tp = rtt[-200:] - out["q_mean"][-201:-1] / 250.0
     assert 0.25 < float(np.median(tp)) < 0.299         # below the plain mean 0.3
     assert sim.model.propagation_delay() < 0.3
 
 
-def test_per_flow_flows_seen_counts_what_a_router_sees():
-    """N 40 -> 30 at 5 s: the 10 flows removed are still seen for flows_window = 1 s after;
-    a flow waiting for its retransmission timer longer than the window is not seen."""
+def test_per_flow_flows_seen_is_the_open_flows_over_the_window():
+    """N 40 -> 30 at 5 s: flows_seen, the flows open at the router averaged over flows_window
+    = 1 s, falls from 40 to 30 linearly over the second after the step (a router's connection
+    tracking sees the 10 resets); a flow waiting for its retransmission timer longer than the
+    window is gone (silent that long), and counts for the part of the window it was open."""
     values = {"model": "flows", "seed": 4, "scenario": "steps", "step_N_times": [5.0],
               "step_N_values": [30.0], "flows_window": 1.0}
     out, _ = run(values, 700)
     t, seen = out["t"], out["flows_seen"]
-    assert np.all(seen[t < 5.0] == 40.0)
-    assert np.all(seen[(t > 5.0) & (t <= 5.99)] == 40.0)
-    assert np.all(seen[t >= 6.01] == 30.0)
-    # timeouts: a flow that idles for its timer (min_rto 3 s) drops out of the count after 1 s
+    assert np.all(seen[t < 5.0] == 40.0) and np.all(seen[t >= 6.0] == 30.0)
+    half = np.flatnonzero(t >= 5.5)[0]
+    assert seen[half] == pytest.approx(35.0, abs=0.11)
     values = {"model": "flows", "seed": 4, "N": 20.0, "flows_timeouts": True, "flows_min_rto": 3.0,
               "buffer": 30.0, "flows_window": 1.0}
     out, sim = run(values, 3000, p=0.0)
     m = sim.model
     waiting = int(np.count_nonzero((m.rto_at >= 0) & (m.idle_since <= m.k - 1000)))
-    assert out["timeouts"][-1] > 0 and m.flows_seen() == 20.0 - waiting
+    assert out["timeouts"][-1] > 0 and m.flows_open(1.0) == 20.0 - waiting
     assert np.min(out["flows_seen"]) < 20.0 <= np.max(out["flows_seen"])
