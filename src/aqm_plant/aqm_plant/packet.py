@@ -114,9 +114,9 @@ class PacketModel:
     seed
         the ns-3 run number (``seed + 1``) and ``rng`` draw the start times.
     flows_window
-        the ``flows_seen`` telemetry key: the flows open at the router (by 5-tuple, from
-        their first packet to their FIN or RST, or until silent this long) averaged over the
-        last ``flows_window`` seconds [s] (issue 17's flow count).
+        the ``flows_seen`` telemetry key: the flows open at the router now (by 5-tuple,
+        from their first packet to their FIN or RST, or until silent ``flows_window`` seconds)
+        [s] (issue 17's flow count).
     native
         None (the project's queue disc, driven by :attr:`p`), or ``(type, attributes)``:
         one of ns-3's own queue discs on the same network instead (``"ns3::PieQueueDisc"``,
@@ -381,7 +381,7 @@ class PacketModel:
         out["q_mean"] = self._rate("q_integral") if self._then is not None else self.q
         out["sojourn"] = self._delta("sojourn_sum") / departures if departures > 0 else 0.0
         # what the online estimator reads (docs/tuning.md section 17): the link's busy time and the
-        # senders' RTT samples' sum (cumulative), the flows open at the router over the window
+        # senders' RTT samples' sum (cumulative), the flows open at the router
         out["busy_time"] = self._cur["busy_ns"] * 1e-9
         out["rtt_sum"] = self._cur["rtt_sum"]
         out["flows_seen"] = float(self._plant.FlowsSeen())

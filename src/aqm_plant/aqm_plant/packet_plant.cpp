@@ -305,7 +305,7 @@ struct PlantConfig
     bool cubic = false;             // congestion control: NewReno (false) or Cubic (true)
     bool ecn = true;
     double drop_above = 1.0;        // p above this: drop instead of mark
-    double flows_window = 2.0;      // FlowsSeen(): the flows open at the router, averaged over this window [s]
+    double flows_window = 2.0;      // FlowsSeen(): a flow silent this long is gone [s]
     double access_ratio = 100.0;    // access and reverse links run this many times faster than C
     uint32_t seed = 0;              // ns-3 run number
     std::vector<double> start_times; // [s], one per initial flow
@@ -502,29 +502,28 @@ class Plant
 
     uint32_t ActiveFlows() const { return static_cast<uint32_t>(m_active.size()); }
 
-    // the flows open at the router, time-averaged over the last flows_window seconds, as a
-    // router's connection tracking knows them: a flow (the queue disc item's 5-tuple hash, as a
-    // flow-aware router keys its flows) is open from its first packet to its FIN or RST, or to its
-    // last packet once it has been silent for the whole window
+    // the flows open at the router now, as a router's connection tracking counts them: a flow
+    // (the queue disc item's 5-tuple hash, as a flow-aware router keys its flows) is open from its
+    // first packet to its FIN or RST, or until it has been silent for flows_window seconds
     double FlowsSeen()
     {
         int64_t now = Simulator::Now().GetNanoSeconds();
         int64_t w = std::llround(m_cfg.flows_window * 1e9);
-        int64_t cut = now - w;
-        double open = 0.0;
+        uint32_t open = 0;
         for (auto it = m_flowSeen.begin(); it != m_flowSeen.end();)
         {
             const FlowSeen& f = it->second;
-            int64_t end = f.closed >= 0 ? f.closed : (now - f.last < w ? now : f.last);
-            if (end <= cut)
+            if (f.closed >= 0 || now - f.last >= w)
             {
-                it = m_flowSeen.erase(it);
+                // closed: kept one window for its stragglers (in flight at its RST); silent: gone
+                int64_t end = f.closed >= 0 ? f.closed : f.last;
+                it = now - end >= w ? m_flowSeen.erase(it) : std::next(it);
                 continue;
             }
-            open += static_cast<double>(end - std::max(f.first, cut));
+            ++open;
             ++it;
         }
-        return w > 0 ? open / static_cast<double>(w) : 0.0;
+        return static_cast<double>(open);
     }
 
     const Counters& GetCounters() const { return m_counters; }

@@ -127,10 +127,9 @@ PLANT_PARAMS: list[ParamSpec] = [
     _ro("packet_start_spread", 1.0, "packet and linux models: the initial flows start at uniform random times "
         "in [0, packet_start_spread]", "s", min=0.0),
     _ro("flows_window", 2.0, "the telemetry's flows_seen is the number of flows open at the router "
-        "(by 5-tuple, from the first packet to the FIN or RST, or until silent this long) averaged "
-        "over the last flows_window seconds (longer than a round trip, in which every flow sends; "
-        "the linux model reports its established connections)", "s", min=0.0, min_exclusive=True,
-        max=3600.0),
+        "now (by 5-tuple, from the first packet to the FIN or RST, or until silent flows_window "
+        "seconds: longer than a round trip, in which every flow sends; the linux model reports its "
+        "established connections)", "s", min=0.0, min_exclusive=True, max=3600.0),
     # the Linux model (kernel TCP in network namespaces; docs/plant.md, "The Linux model")
     _ro("linux_tcp", "reno", "linux model: the senders' congestion control, set on each socket "
         "(TCP_CONGESTION)", choices=("reno", "cubic", "bbr")),

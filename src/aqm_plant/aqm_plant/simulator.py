@@ -16,7 +16,6 @@ bit-identical trajectories.
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -122,10 +121,6 @@ class PlantSimulator:
         #: s + R(s), whatever the order of the sends)
         self._acks: dict[int, list[float]] = {}
         self._acked = 0                  # the periods whose acknowledgements have arrived
-        #: the flows open at each sample of the last flows_window, and their sum
-        self._flows_window = max(1, int(round(v["flows_window"] / self._period_s)))
-        self._flows_open: deque = deque([self.model.flows_open(v["flows_window"])] if self._observed else [])
-        self._flows_sum = self._flows_open[0] if self._observed else 0.0
 
     # -- time ------------------------------------------------------------------------
     @property
@@ -270,18 +265,11 @@ class PlantSimulator:
         queue; the per-flow model's Tp is its flows' Tp_i weighted by their rates), the period's
         packets acknowledged evenly over the period's length from t0 + R(s) on (t0 its start)
         and counted in the periods that interval overlaps, pro rata (the order of arrival may
-        differ from the order of the sends when Tp falls faster than time passes); ``flows_seen``: the
-        flows open at the router (:meth:`~aqm_plant.router_queue.QueueModel.flows_open`) averaged
-        over the samples of the last ``flows_window``.
+        differ from the order of the sends when Tp falls faster than time passes).
         """
         m = self.model
         self._q_mean = (m.q_sum - q_sum) / self.sample_steps
         self._busy_time += busy_s
-        opened = self._flows_open
-        opened.append(m.flows_open(self.values["flows_window"]))
-        self._flows_sum += opened[-1]
-        if len(opened) > self._flows_window:
-            self._flows_sum -= opened.popleft()
         R = self._q_mean / m.C + m.propagation_delay()
         if R < R_MIN:
             R = R_MIN
@@ -355,7 +343,7 @@ class PlantSimulator:
         }
         if self._observed:      # the estimator's keys (the packet and Linux models add theirs)
             out.update(q_mean=self._q_mean if self._period is not None else q, arrivals=m.arrived,
-                       busy_time=self._busy_time, flows_seen=self._flows_sum / len(self._flows_open),
+                       busy_time=self._busy_time, flows_seen=m.flows_open(self.values["flows_window"]),
                        rtt_samples=self._rtt_samples, rtt_sum=self._rtt_sum)
         extra = getattr(m, "telemetry", None)   # the models' own keys
         if extra is not None:

@@ -70,18 +70,15 @@ def test_per_flow_rtt_weights_the_flows_delays_by_their_rates():
     assert sim.model.propagation_delay() < 0.3
 
 
-def test_per_flow_flows_seen_is_the_open_flows_over_the_window():
-    """N 40 -> 30 at 5 s: flows_seen, the flows open at the router averaged over flows_window
-    = 1 s, falls from 40 to 30 linearly over the second after the step (a router's connection
-    tracking sees the 10 resets); a flow waiting for its retransmission timer longer than the
-    window is gone (silent that long), and counts for the part of the window it was open."""
+def test_per_flow_flows_seen_is_the_open_flows():
+    """N 40 -> 30 at 5 s: flows_seen, the flows open at the router, is 30 from the step on (a
+    router's connection tracking sees the 10 resets); a flow waiting for its retransmission timer
+    longer than flows_window = 1 s is gone (silent that long)."""
     values = {"model": "flows", "seed": 4, "scenario": "steps", "step_N_times": [5.0],
               "step_N_values": [30.0], "flows_window": 1.0}
     out, _ = run(values, 700)
     t, seen = out["t"], out["flows_seen"]
-    assert np.all(seen[t < 5.0] == 40.0) and np.all(seen[t >= 6.0] == 30.0)
-    half = np.flatnonzero(t >= 5.5)[0]
-    assert seen[half] == pytest.approx(35.0, abs=0.11)
+    assert np.all(seen[t < 5.0] == 40.0) and np.all(seen[t > 5.0] == 30.0)
     values = {"model": "flows", "seed": 4, "N": 20.0, "flows_timeouts": True, "flows_min_rto": 3.0,
               "buffer": 30.0, "flows_window": 1.0}
     out, sim = run(values, 3000, p=0.0)

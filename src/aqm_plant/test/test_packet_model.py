@@ -302,9 +302,8 @@ def test_head_sojourn_is_what_ns3s_pie_measures(ns3):
 def test_the_estimators_keys(ns3):
     """Issue 17's observation keys on ns-3: the busy time is the link's (its growth per period
     the utilisation), the RTT samples' mean the senders' R, flows_seen the flows open at the
-    router averaged over flows_window = 2 s (all 40 once they have started; the 10 reset at 6 s
-    close with their RST: 30 from 8 s on, 35 half way; their stragglers, in flight at the RST,
-    do not open them again)."""
+    router (all 40 once they have started; the 10 reset at 6 s close with their RST: 30 once the
+    RSTs have reached the router; their stragglers, in flight at the RST, do not open them again)."""
     values = {**SEED_PLANT, "seed": 2, "scenario": "steps", "step_N_times": [6.0],
               "step_N_values": [30.0]}
     out = PlantSimulator(values).run(1000, controller=lambda s: 0.08 if s["q"] < 100.0 else 0.15)
@@ -317,6 +316,5 @@ def test_the_estimators_keys(ns3):
     # (one flow's first SYN was dropped: silent for ns-3's 3 s SYN timeout, longer than the window,
     # it is open again from its second SYN on)
     assert np.all(seen[(t > 3.5) & (t <= 6.0)] >= 39.0) and seen[np.flatnonzero(t >= 6.0)[0]] == 40.0
-    assert np.all(np.abs(seen[t >= 8.01] - 30.0) < 0.05)
-    assert seen[np.flatnonzero(t >= 7.0)[0]] == pytest.approx(35.0, abs=0.1)
+    assert np.all(seen[t >= 6.1] == 30.0)
     assert np.all(np.diff(out["arrivals"]) >= 0) and "q_mean" in out and "marks" in out
