@@ -41,7 +41,7 @@ from aqm_common.jsonutil import dumps
 from aqm_common.params import ParameterError, did_you_mean, validate
 
 from .compare_defs import (CASES, COLUMNS, ENTRIES, RENAMED_ENTRIES, Case, CompareResult, Entry, Row, Stat,
-                           network_box, real_network)
+                           network_box, real_network, segments)
 from .compare_designs import DECAY_SIGMA, DesignContext, boundary_gains, design_cell, linear_analysis
 
 __all__ = ["Case", "Entry", "CASES", "ENTRIES", "COLUMNS", "plant_models", "available_entries",
@@ -113,11 +113,14 @@ def _case_values(case: Case, duration: float | None):
 
 
 def _scenario_facts(case: Case, plant: Mapping[str, Any], seeds: Sequence[int]) -> dict:
-    """The hold time of a random scenario's values and its churn, averaged over the seeds (none
-    for a constant network)."""
+    """The hold time of a random scenario's values and its churn, averaged over the seeds; a
+    step scenario's ``segments`` (``[t0, t1, N, C, Tp]`` each: :func:`compare_defs.segments`);
+    none for a constant network."""
     from aqm_plant.scenarios import churn
 
     pl = {**plant, **case.plant}
+    if pl["scenario"] == "steps":
+        return {"segments": [[t0, t1, *net] for t0, t1, net in segments(pl)]}
     if pl["scenario"] != "paper_robustness":
         return {}
     per_seed = [churn({**pl, "seed": int(s)}, float(pl["duration"])) for s in seeds]
@@ -181,10 +184,13 @@ def compare(cases: Sequence[str], entries: Sequence[str], plants: Sequence[str],
                         # then what the model needs whatever the config says (linux: real time)
                         pl = {**v[PLANT_NODE], **CASES[c].plant, **MODEL_VALUES.get(plant, {}),
                               "model": plant, "seed": int(seed)}
-                        lspecs.append({"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
-                                       "q_ref": float(v[TUNER_NODE]["q0"]),
-                                       "transient_end": float(min(transient, 0.5 * pl["duration"])),
-                                       "trace_points": 1000})
+                        spec = {"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
+                                "q_ref": float(v[TUNER_NODE]["q0"]),
+                                "transient_end": float(min(transient, 0.5 * pl["duration"])),
+                                "trace_points": 1000}
+                        if ENTRIES[e].adapt:
+                            spec["adapt"] = True
+                        lspecs.append(spec)
                         lkeys.append((c, e, plant, int(seed)))
         louts = run_cells(LOOP_CELL, lspecs, executor=executor, cache=cache, fresh=fresh,
                           labels=[f"{c} / {e} / {p} / seed {s}" for c, e, p, s in lkeys], progress=progress)

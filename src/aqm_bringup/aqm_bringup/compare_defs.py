@@ -23,7 +23,7 @@ from aqm_common.text import fmt
 from aqm_plant.scenarios import HOLD_DEFAULT, HOLD_PACKET
 
 __all__ = ["Case", "CASES", "Entry", "ENTRIES", "RENAMED_ENTRIES", "network_box", "real_network", "Stat",
-           "Row", "COLUMNS", "CompareResult"]
+           "Row", "COLUMNS", "CompareResult", "segments", "SEGMENT_OFFSET"]
 
 
 # ---------------------------------------------------------------------------- cases
@@ -65,17 +65,55 @@ CASES = {
                             f"{_ROBUSTNESS}; the random values held {HOLD_PACKET:g} s (flows living many "
                             "round trips)", 200.0, kind="robustness",
                             plant={"robust_resample_period": HOLD_PACKET}),
+    "steps": Case("steps", "steps.yaml",
+                  "issue 17's step scenario: N 40 -> 60 flows at 60 s, C 250 -> 400 packets/s at "
+                  "120 s, Tp 0.3 -> 0.5 s at 180 s; the controller knows only the first network "
+                  "(40, 250, 0.3); q0 = 100 packets; from an empty queue", 240.0),
 }
+
+#: the per-segment metrics of a step scenario are taken this long after each step [s]
+#: (issue 17: "after 10 s in each segment")
+SEGMENT_OFFSET = 10.0
+
+
+def segments(plant: Mapping[str, Any]) -> list[tuple[float, float, tuple[float, float, float]]]:
+    """The constant stretches of a ``steps`` scenario: ``(t0, t1, (N, C, Tp))`` each [s]; one
+    stretch over the run for any other scenario with a constant network (none for the random
+    one)."""
+    if plant["scenario"] == "paper_robustness":
+        return []
+    duration = float(plant["duration"])
+    net = {k: float(plant[k]) for k in ("N", "C", "Tp")}
+    changes: dict[float, dict[str, float]] = {}
+    if plant["scenario"] == "steps":
+        for k in ("N", "C", "Tp"):
+            for t, v in zip(plant[f"step_{k}_times"], plant[f"step_{k}_values"]):
+                changes.setdefault(float(t), {})[k] = float(v)
+    out, t0 = [], 0.0
+    for t in sorted(changes):
+        if t >= duration:
+            break
+        if t > t0:
+            out.append((t0, t, (net["N"], net["C"], net["Tp"])))
+        net.update(changes[t])
+        t0 = t
+    out.append((t0, duration, (net["N"], net["C"], net["Tp"])))
+    return out
 
 
 def network_box(plant: Mapping[str, Any], tuner: Mapping[str, Any]) -> list[list[float]]:
     """The (N, C, Tp) ranges the robust design covers for a case.
 
-    Constant network: from the nominal (tuner) to the real (plant) values.
-    ``paper_robustness``: mean - 2 std to mean + amplitude + 2 std of each
+    Constant network: from the nominal (tuner) to the real (plant) values; ``steps``: from the
+    nominal to every value the steps take.  ``paper_robustness``: mean - 2 std to mean +
+    amplitude + 2 std of each
     quantity (std = sqrt(variance)), the range the scenario stays in ~95 % of
     the time; N, C at least 1, Tp at least 0.
     """
+    if plant["scenario"] == "steps":
+        nets = [n for _, _, n in segments(plant)]
+        return [[min([float(tuner[k])] + [n[i] for n in nets]), max([float(tuner[k])] + [n[i] for n in nets])]
+                for i, k in enumerate(("N", "C", "Tp"))]
     if plant["scenario"] != "paper_robustness":
         return [sorted([float(tuner[k]), float(plant[k])]) for k in ("N", "C", "Tp")]
     box = []
@@ -87,9 +125,14 @@ def network_box(plant: Mapping[str, Any], tuner: Mapping[str, Any]) -> list[list
 
 
 def real_network(plant: Mapping[str, Any]) -> tuple[float, float, float]:
-    """The real plant's (N, C, Tp): as configured, or the scenario's means."""
+    """The real plant's (N, C, Tp): as configured, or the scenario's means (``steps``: the
+    time average over the run)."""
     if plant["scenario"] == "paper_robustness":
         return tuple(float(plant[f"robust_{k}_mean"]) for k in ("N", "C", "Tp"))
+    if plant["scenario"] == "steps":
+        segs = segments(plant)
+        span = sum(t1 - t0 for t0, t1, _ in segs)
+        return tuple(sum((t1 - t0) * n[i] for t0, t1, n in segs) / span for i in range(3))
     return float(plant["N"]), float(plant["C"]), float(plant["Tp"])
 
 
@@ -107,6 +150,8 @@ class Entry:
     requires: Callable[[], str | None] = lambda: None
     #: the case kinds (:attr:`Case.kind`) it belongs to (None: every case)
     cases: tuple[str, ...] | None = None
+    #: the loop runs with the tuner's self-tuning on (issue 17: the in-process adaptive loop)
+    adapt: bool = False
 
     def applies(self, case: str) -> bool:
         kind = CASES[case].kind if case in CASES else case
@@ -123,6 +168,8 @@ ENTRIES: dict[str, Entry] = {e.name: e for e in [
     Entry("optimum_paper", "certified optimum (paper coefficients)"),
     Entry("decay", "decay-constrained optimum (design and real network)", cases=("example",)),
     Entry("robust", "robust design (box)"),
+    Entry("adaptive", "certified optimum, self-tuning (adapt)",
+          cases=("steps", "robustness"), adapt=True),
     Entry("pi_hollot", "Hollot's PI (crossover at the TCP pole)"),
     Entry("pi_hollot_pm", "Hollot's PI (published phase margin)"),
     Entry("pie", "PIE (RFC 8033 defaults)"),
@@ -138,22 +185,24 @@ RENAMED_ENTRIES = {old: old.replace("seed_", "paper_", 1) for old in (
 # ---------------------------------------------------------------------------- the results
 @dataclass
 class Stat:
-    """Mean and spread (sample standard deviation) of a metric over seeds; NaN runs counted."""
+    """Mean and spread (sample standard deviation) of a metric over seeds; NaN runs counted;
+    the largest value (``max``, NaN when none is finite)."""
 
     mean: float
     std: float
     n: int
     finite: int
+    max: float = math.nan
 
     @classmethod
     def of(cls, values: Sequence[float | None]) -> "Stat":
         x = np.array([math.nan if v is None else float(v) for v in values], dtype=float)
         ok = x[np.isfinite(x)]
         if ok.size and np.all(ok == ok[0]):           # equal runs: no rounding noise as spread
-            return cls(float(ok[0]), 0.0, int(x.size), int(ok.size))
+            return cls(float(ok[0]), 0.0, int(x.size), int(ok.size), float(ok[0]))
         mean = float(np.mean(ok)) if ok.size else math.nan
         std = float(np.std(ok, ddof=1)) if ok.size > 1 else (0.0 if ok.size else math.nan)
-        return cls(mean, std, int(x.size), int(ok.size))
+        return cls(mean, std, int(x.size), int(ok.size), float(np.max(ok)) if ok.size else math.nan)
 
     def text(self, spec: str = ".3g") -> str:
         if self.finite == 0:
@@ -181,7 +230,7 @@ class Row:
     def to_dict(self) -> dict:
         return {"case": self.case, "entry": self.entry, "label": self.label, "plant": self.plant,
                 "seeds": self.seeds, "failed": self.failed,
-                "metrics": {k: {"mean": s.mean, "std": s.std, "n": s.n, "finite": s.finite}
+                "metrics": {k: {"mean": s.mean, "std": s.std, "n": s.n, "finite": s.finite, "max": s.max}
                             for k, s in self.metrics.items()}}
 
 
@@ -215,7 +264,8 @@ class CompareResult:
     cells: dict[str, int]
     #: case -> {"nominal": [N, C, Tp, q0] the controller knows, "real": [N, C, Tp] of the plant}
     networks: dict[str, dict] = field(default_factory=dict)
-    #: case -> the random scenario's facts (``hold`` [s], its churn: :func:`aqm_plant.scenarios.churn`)
+    #: case -> the scenario's facts (random: ``hold`` [s] and its churn, :func:`aqm_plant.scenarios.churn`;
+    #: steps: ``segments``, [t0, t1, N, C, Tp] each)
     scenarios: dict[str, dict] = field(default_factory=dict)
 
     def row(self, case: str, entry: str, plant: str) -> Row | None:

@@ -154,6 +154,21 @@ def _from_design(result: dict, tuner: dict, ctx: DesignContext, rule: str):
                     **linear_analysis(ctx, g["Kp"], g["Ki"], g["Kd"])}
 
 
+def _adaptive(ctx: DesignContext):
+    """The start of the self-tuning loop: the design the tuner's values ask for
+    (:func:`aqm_tuner.params.design_inputs`: with a calibration or a noise term when the case
+    sets them), for the network the controller knows; the loop retunes it by itself."""
+    from aqm_tuner.design import design
+    from aqm_tuner.params import design_inputs
+
+    result = design(**design_inputs(ctx.tuner)).to_dict()
+    values, info = _from_design(result, dict(ctx.tuner), ctx,
+                                "the tuner's design for the network it knows, then self-tuning: it "
+                                "estimates N, C, Tp from the plant's telemetry and retunes for the "
+                                "estimate (docs/tuning.md section 17)")
+    return values, {**info, "adapt": True}
+
+
 def _optimum(coefficients: str):
     def values(ctx: DesignContext):
         result, tuner = _design_result(ctx, coefficients=coefficients)
@@ -246,6 +261,7 @@ DESIGNS: dict[str, Callable[[DesignContext], tuple[dict, dict]]] = {
     "optimum_paper": _optimum("paper"),
     "decay": _decay,
     "robust": _robust,
+    "adaptive": _adaptive,
     "pi_hollot": _hollot(False),
     "pi_hollot_pm": _hollot(True),
     "pie": _pie(False),

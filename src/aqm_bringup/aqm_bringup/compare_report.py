@@ -23,6 +23,7 @@ from aqm_common.text import fmt
 
 from .closed_loop import PAPER_NOMINAL
 from .compare_defs import CASES, COLUMNS, ENTRIES, CompareResult
+from .compare_steps import ADAPTIVE, adaptive_lines, plot_steps, robustness_checks, steps_section
 
 PAPER_TP = PAPER_NOMINAL[2]
 
@@ -213,7 +214,8 @@ def _save(plt, fig, path: Path) -> Path:
 
 
 def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str = "results_") -> list[Path]:
-    """The step responses together, the robustness responses, the scenario's N, C, Tp (one PNG each)."""
+    """The step responses together, the robustness responses, the scenario's N, C, Tp, the step
+    scenario's queues and estimates (one PNG each)."""
     from .loop_figures import _pyplot
 
     plt = _pyplot()
@@ -289,6 +291,9 @@ def plot_figures(res: CompareResult, directory: str | os.PathLike, prefix: str =
             axes[-1].set_xlabel("time [s]")
             fig.suptitle(f"the robustness scenario's network{held} (seed {seed})")
             written.append(_save(plt, fig, directory / f"{prefix}scenario{suffix}.png"))
+    for case in (c for c in res.cases if CASES[c].kind == "steps"):
+        if plot_steps(res, case, directory / f"{prefix}{case}.png"):
+            written.append(directory / f"{prefix}{case}.png")
     return written
 
 
@@ -789,13 +794,20 @@ def document(res: CompareResult, *, figures: Sequence[str], command: str, versio
     figs = {f.rsplit("/", 1)[-1]: f for f in figures}
     for case in res.cases:
         title = {"example": "The paper's example", "robustness": "The robustness scenario",
-                 "robustness_slow": "The robustness scenario at the physical hold time"}.get(case, case)
+                 "robustness_slow": "The robustness scenario at the physical hold time",
+                 "steps": "The step scenario: self-tuning (issue 17)"}.get(case, case)
         out += [f"## {title}", "", CASES[case].title[0].upper() + CASES[case].title[1:] + ".", ""]
         if case == "robustness_slow":
             out += _hold_text(res) + [""]
         out += ["Controllers (gains in 1/packet, 1/(packet s), s/packet):", "", design_table(res, case), "",
                 "Closed loop (mean ± spread over the seeds):", "", results_table(res, case), ""]
-        names = (["results_step.png"] if case == "example"
+        if CASES[case].kind == "steps":
+            out += steps_section(res, case)
+        elif CASES[case].kind == "robustness" and ADAPTIVE in res.entries and robustness_checks(res, case):
+            out += ["Issue 17's criteria (the self-tuning loop against the design for the network the "
+                    "controller knows):", ""] + adaptive_lines(robustness_checks(res, case)) + [""]
+        names = (["results_step.png"] if case == "example" else [f"results_{case}.png"]
+                 if CASES[case].kind == "steps"
                  else [f"results_robustness{_suffix(case)}.png", f"results_scenario{_suffix(case)}.png"])
         for n in names:
             if n in figs:

@@ -13,7 +13,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["RUN_METRIC_UNITS", "run_metrics", "plant_loop", "loop_cell"]
+__all__ = ["RUN_METRIC_UNITS", "run_metrics", "segment_metrics", "plant_loop", "adaptive_loop", "loop_cell"]
 
 
 #: units of :func:`run_metrics` beyond :data:`aqm_bringup.metrics.METRIC_UNITS`
@@ -83,6 +83,43 @@ def run_metrics(trace, q_ref: float, *, transient_end: float | None = None) -> d
     return m
 
 
+#: the estimates of the adaptive loop compared with the truth per segment (trace ``est.<q>``)
+_ESTIMATED = (("N", 0), ("C", 1), ("Tp", 2), ("N_window", 0))
+
+
+def segment_metrics(trace, plant: Mapping[str, Any], offset: float | None = None) -> dict[str, float]:
+    """Per constant stretch of a step scenario, from ``offset`` s after its start to its end
+    (issue 17: "after 10 s in each segment"): the queue's ``seg<i>_q_p5``, ``_q_p50``,
+    ``_q_p95`` [packets]; with the adaptive loop's estimates in the trace also, per estimated
+    quantity X (N, C, Tp and the window route's N_window), ``seg<i>_est_X`` (its median) and
+    ``seg<i>_est_X_err`` (the largest relative error against the segment's truth, as a
+    fraction).  Empty for a scenario without segments (the random one) or with one."""
+    from .compare_defs import SEGMENT_OFFSET, segments
+
+    segs = segments(plant)
+    if len(segs) < 2:
+        return {}
+    offset = SEGMENT_OFFSET if offset is None else offset
+    t = np.asarray(trace["t"], dtype=float)
+    q = np.asarray(trace["q"], dtype=float)
+    out: dict[str, float] = {}
+    for i, (t0, t1, truth) in enumerate(segs):
+        m = (t >= t0 + offset) & (t < t1)
+        if not m.any():
+            continue
+        for pct in (5, 50, 95):
+            out[f"seg{i}_q_p{pct}"] = float(np.percentile(q[m], pct))
+        for name, j in _ESTIMATED:
+            if "est." + name not in trace:
+                continue
+            x = np.asarray(trace["est." + name], dtype=float)[m]
+            x = x[np.isfinite(x)]
+            if x.size:
+                out[f"seg{i}_est_{name}"] = float(np.median(x))
+                out[f"seg{i}_est_{name}_err"] = float(np.max(np.abs(x / truth[j] - 1.0)))
+    return out
+
+
 def _decimate(trace, columns: Iterable[str], points: int) -> dict[str, list[float]]:
     """Every k-th sample of the columns (at most ``points`` of them), to 6 significant digits."""
     n = len(trace["t"])
@@ -131,6 +168,19 @@ def plant_loop(plant: Mapping[str, Any], controller: Mapping[str, Any]) -> dict[
     return cols
 
 
+def adaptive_loop(config) -> tuple[dict[str, np.ndarray], int]:
+    """The self-tuning loop of a stack config in-process (:func:`aqm_bringup.closed_loop.simulate`
+    with the tuner's ``adapt`` on: the start-up design, the estimate from the telemetry, the
+    retunes, the trajectory ``aqm run --adapt`` reproduces bit for bit): its columns (the
+    telemetry, ``p`` the answers, ``ctl.*``, ``est.*``) and the number of retunes."""
+    from .closed_loop import simulate
+    from .stack_config import StackConfig
+
+    values = {**config.values, "aqm_tuner": {**config.tuner, "adapt": True}}
+    res = simulate(StackConfig(config.path, values))
+    return res.trace.columns, len(res.trace.designs) - 1
+
+
 def loop_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     """The closed loop of one stack, in-process: metrics and a decimated trajectory.
 
@@ -138,13 +188,24 @@ def loop_cell(spec: Mapping[str, Any]) -> dict[str, Any]:
     config would be; the controller runs its values as given, no tuner push;
     the loop is :func:`plant_loop`),
     ``q_ref`` [packets] (the metrics' set point), optional ``transient_end`` [s]
-    and ``trace_points`` (default 1000).  Returns ``{"metrics": run_metrics(...),
-    "trace": {"t", "q", "p", and "N", "C", "Tp" when they vary}}``.
+    and ``trace_points`` (default 1000); ``adapt`` true: the self-tuning loop
+    (:func:`adaptive_loop`: the tuner's design and its retunes, not the controller's values).
+    Returns ``{"metrics": run_metrics(...) and, on a step scenario, segment_metrics(...)
+    (plus ``retunes`` of the adaptive loop), "trace": {"t", "q", "p", and "N", "C", "Tp"
+    when they vary, the estimates "est.N", "est.C", "est.Tp" of the adaptive loop}}``.
     """
     from .stack_config import load_stack_config
 
     config = load_stack_config(None, spec["values"])
-    trace = plant_loop(config.plant, config.controller)
+    retunes = None
+    if spec.get("adapt"):
+        trace, retunes = adaptive_loop(config)
+    else:
+        trace = plant_loop(config.plant, config.controller)
     metrics = run_metrics(trace, float(spec["q_ref"]), transient_end=spec.get("transient_end"))
-    cols = ["t", "q", "p"] + [k for k in ("N", "C", "Tp") if k in trace and _varies(trace[k])]
+    metrics.update(segment_metrics(trace, config.plant))
+    if retunes is not None:
+        metrics["retunes"] = float(retunes)
+    cols = ["t", "q", "p"] + [k for k in ("N", "C", "Tp") if k in trace and _varies(trace[k])] + \
+        [k for k in ("est.N", "est.C", "est.Tp") if k in trace]
     return {"metrics": metrics, "trace": _decimate(trace, cols, int(spec.get("trace_points", 1000)))}

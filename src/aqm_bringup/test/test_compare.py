@@ -200,7 +200,8 @@ def test_the_robustness_case_runs_at_both_hold_times(tmp_path, capsys):
 
 
 def test_the_report_only_reads_the_shared_definitions():
-    """compare_report imports compare_defs (cases, catalogue, result types), never the sweep."""
+    """compare_report imports compare_defs (cases, catalogue, result types) and its step-scenario
+    part compare_steps, never the sweep."""
     code = ("import sys, aqm_bringup.compare_report; "
             "print(sorted(m for m in sys.modules if m.startswith('aqm_bringup.compare')))")
     import subprocess
@@ -208,4 +209,4 @@ def test_the_report_only_reads_the_shared_definitions():
 
     mods = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                      check=True).stdout.replace("'", '"'))
-    assert mods == ["aqm_bringup.compare_defs", "aqm_bringup.compare_report"]
+    assert mods == ["aqm_bringup.compare_defs", "aqm_bringup.compare_report", "aqm_bringup.compare_steps"]
