@@ -184,7 +184,9 @@ def compare(cases: Sequence[str], entries: Sequence[str], plants: Sequence[str],
                         # then what the model needs whatever the config says (linux: real time)
                         pl = {**v[PLANT_NODE], **CASES[c].plant, **MODEL_VALUES.get(plant, {}),
                               "model": plant, "seed": int(seed)}
-                        spec = {"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: v[TUNER_NODE]},
+                        # a self-tuning loop's tuner runs with its entry's values (a profile's)
+                        tun = {**v[TUNER_NODE], **designs[c][e]["info"].get("tuner_values", {})}
+                        spec = {"values": {PLANT_NODE: pl, CONTROLLER_NODE: ctl, TUNER_NODE: tun},
                                 "q_ref": float(v[TUNER_NODE]["q0"]),
                                 "transient_end": float(min(transient, 0.5 * pl["duration"])),
                                 "trace_points": 1000}

@@ -170,6 +170,7 @@ ENTRIES: dict[str, Entry] = {e.name: e for e in [
     Entry("robust", "robust design (box)"),
     Entry("adaptive", "certified optimum, self-tuning (adapt)",
           cases=("steps", "robustness"), adapt=True),
+    Entry("adaptive_packet", "packet profile, self-tuning (adapt)", cases=("steps", "robustness"), adapt=True),
     Entry("pi_hollot", "Hollot's PI (crossover at the TCP pole)"),
     Entry("pi_hollot_pm", "Hollot's PI (published phase margin)"),
     Entry("pie", "PIE (RFC 8033 defaults)"),

@@ -154,19 +154,30 @@ def _from_design(result: dict, tuner: dict, ctx: DesignContext, rule: str):
                     **linear_analysis(ctx, g["Kp"], g["Ki"], g["Kd"])}
 
 
-def _adaptive(ctx: DesignContext):
+def _adaptive(profile: str | None = None):
     """The start of the self-tuning loop: the design the tuner's values ask for
     (:func:`aqm_tuner.params.design_inputs`: with a calibration or a noise term when the case
-    sets them), for the network the controller knows; the loop retunes it by itself."""
-    from aqm_tuner.design import design
-    from aqm_tuner.params import design_inputs
+    sets them; with ``profile`` that profile's tuner and controller values on top,
+    :data:`aqm_tuner.profiles.PROFILES`), for the network the controller knows; the loop
+    retunes it by itself with the same values (``info["tuner_values"]``: what the loop's tuner
+    gets on top of the case's)."""
+    def values(ctx: DesignContext):
+        from aqm_tuner.design import design
+        from aqm_tuner.params import design_inputs
+        from aqm_tuner.profiles import PROFILES
 
-    result = design(**design_inputs(ctx.tuner)).to_dict()
-    values, info = _from_design(result, dict(ctx.tuner), ctx,
-                                "the tuner's design for the network it knows, then self-tuning: it "
-                                "estimates N, C, Tp from the plant's telemetry and retunes for the "
-                                "estimate (docs/tuning.md section 17)")
-    return values, {**info, "adapt": True}
+        prof = PROFILES[profile] if profile else None
+        tuner = {**ctx.tuner, **(prof.tuner if prof else {})}
+        result = design(**design_inputs(tuner)).to_dict()
+        what = f"the `{profile}` profile's design" if prof else "the tuner's design"
+        out, info = _from_design(result, tuner, ctx,
+                                 f"{what} for the network it knows, then self-tuning: it estimates N, C, "
+                                 "Tp from the plant's telemetry and retunes for the estimate "
+                                 "(docs/tuning.md section 17)")
+        if prof:
+            out = {**out, **prof.controller}
+        return out, {**info, "adapt": True, "tuner_values": dict(prof.tuner) if prof else {}}
+    return values
 
 
 def _optimum(coefficients: str):
@@ -261,7 +272,8 @@ DESIGNS: dict[str, Callable[[DesignContext], tuple[dict, dict]]] = {
     "optimum_paper": _optimum("paper"),
     "decay": _decay,
     "robust": _robust,
-    "adaptive": _adaptive,
+    "adaptive": _adaptive(),
+    "adaptive_packet": _adaptive("packet"),
     "pi_hollot": _hollot(False),
     "pi_hollot_pm": _hollot(True),
     "pie": _pie(False),

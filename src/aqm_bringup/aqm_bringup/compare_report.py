@@ -23,7 +23,7 @@ from aqm_common.text import fmt
 
 from .closed_loop import PAPER_NOMINAL
 from .compare_defs import CASES, COLUMNS, ENTRIES, CompareResult
-from .compare_steps import ADAPTIVE, adaptive_lines, plot_steps, robustness_checks, steps_section
+from .compare_steps import plot_steps, robustness_section, steps_section
 
 PAPER_TP = PAPER_NOMINAL[2]
 
@@ -803,9 +803,8 @@ def document(res: CompareResult, *, figures: Sequence[str], command: str, versio
                 "Closed loop (mean ± spread over the seeds):", "", results_table(res, case), ""]
         if CASES[case].kind == "steps":
             out += steps_section(res, case)
-        elif CASES[case].kind == "robustness" and ADAPTIVE in res.entries and robustness_checks(res, case):
-            out += ["Issue 17's criteria (the self-tuning loop against the design for the network the "
-                    "controller knows):", ""] + adaptive_lines(robustness_checks(res, case)) + [""]
+        elif CASES[case].kind == "robustness":
+            out += robustness_section(res, case)
         names = (["results_step.png"] if case == "example" else [f"results_{case}.png"]
                  if CASES[case].kind == "steps"
                  else [f"results_robustness{_suffix(case)}.png", f"results_scenario{_suffix(case)}.png"])

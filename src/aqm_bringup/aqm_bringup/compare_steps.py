@@ -4,7 +4,7 @@ tables, the estimates against the truth, and the issue's criteria on both scenar
 Made from a :class:`aqm_bringup.compare_defs.CompareResult` only (the keys of
 :func:`aqm_bringup.loop_cells.segment_metrics` in its rows, the segments in its
 ``scenarios``), like the rest of :mod:`aqm_bringup.compare_report`, which calls
-:func:`steps_section` for a ``steps`` case and :func:`robustness_checks` for a robustness one.
+:func:`steps_section` for a ``steps`` case and :func:`robustness_section` for a robustness one.
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ from aqm_common.text import fmt
 
 from .compare_defs import ENTRIES, SEGMENT_OFFSET, CompareResult
 
-__all__ = ["segment_names", "segments_table", "estimates_table", "steps_checks", "robustness_checks", "plot_steps",
-           "adaptive_lines", "steps_section", "FIXED", "ROBUST", "ADAPTIVE"]
+__all__ = ["segment_names", "segments_table", "adaptive_entries", "estimates_table", "steps_checks",
+           "robustness_checks", "plot_steps", "adaptive_lines", "steps_section", "robustness_section", "FIXED",
+           "ROBUST", "ADAPTIVE"]
 
 #: the entries the issue's criteria compare: the self-tuning loop, the design for the network
 #: the controller knows, the robust design over the case's box
@@ -77,15 +78,20 @@ def segments_table(res: CompareResult, case: str = "steps") -> str:
     return _md(["plant", "controller"] + names, rows)
 
 
-def estimates_table(res: CompareResult, case: str = "steps") -> str:
-    """The adaptive loop's estimates against the truth per segment and plant: the median from
+def adaptive_entries(res: CompareResult, case: str) -> list[str]:
+    """The self-tuning entries (``Entry.adapt``) with rows in ``case``."""
+    return [e for e in res.entries if ENTRIES[e].adapt and any(res.row(case, e, p) for p in res.plants)]
+
+
+def estimates_table(res: CompareResult, case: str = "steps", entry: str = ADAPTIVE) -> str:
+    """A self-tuning loop's (``entry``) estimates against the truth per segment and plant: the median from
     SEGMENT_OFFSET s after the step to the segment's end (mean over the seeds), and the largest
     relative error there in any seed, for N (the counted flows, the one the tuner uses), C, Tp
     and the window equation's N (the classic alternative)."""
     segs, names = _segments(res, case), segment_names(res, case)
     rows = []
     for plant in res.plants:
-        r = res.row(case, ADAPTIVE, plant)
+        r = res.row(case, entry, plant)
         if r is None:
             continue
         for i, (name, seg) in enumerate(zip(names, segs)):
@@ -98,17 +104,18 @@ def estimates_table(res: CompareResult, case: str = "steps") -> str:
     return _md(["plant", "segment", "truth N/C/Tp", "N̂ counted", "Ĉ", "T̂p", "N̂ window equation"], rows)
 
 
-def steps_checks(res: CompareResult, case: str = "steps") -> list[tuple[str, str, bool, str]]:
-    """Issue 17's criteria on the step scenario, per plant: ``(plant, criterion, met, where it
-    fails)``."""
+def steps_checks(res: CompareResult, case: str = "steps",
+                 entry: str = ADAPTIVE) -> list[tuple[str, str, bool, str]]:
+    """Issue 17's criteria on the step scenario for a self-tuning ``entry``, per plant:
+    ``(plant, criterion, met, where it fails)``."""
     segs, names = _segments(res, case), segment_names(res, case)
     out = []
     for plant in res.plants:
-        r = res.row(case, ADAPTIVE, plant)
+        r = res.row(case, entry, plant)
         if r is None:
             continue
         q0 = res.networks.get(case, {}).get("nominal", [math.nan] * 4)[3]
-        med = [_mean(res, case, ADAPTIVE, plant, f"seg{i}_q_p50") for i in range(len(segs))]
+        med = [_mean(res, case, entry, plant, f"seg{i}_q_p50") for i in range(len(segs))]
         bad = [f"{n}: {fmt(m, '.4g')}" for n, m in zip(names, med) if not abs(m - q0) <= 0.05 * q0]
         out.append((plant, f"median q within ±5 % of q0 = {fmt(q0, 'g')} in every segment", not bad,
                     "; ".join(bad)))
@@ -116,7 +123,7 @@ def steps_checks(res: CompareResult, case: str = "steps") -> list[tuple[str, str
             if res.row(case, other, plant) is None:
                 continue
             bad = [f"{n}: w {fmt(a, '.3g')} vs {fmt(b, '.3g')}" for n, a, b in
-                   ((n, _width(res, case, ADAPTIVE, plant, i), _width(res, case, other, plant, i))
+                   ((n, _width(res, case, entry, plant, i), _width(res, case, other, plant, i))
                     for i, n in enumerate(names)) if not a < b]
             out.append((plant, f"p5–p95 narrower than `{other}`'s in every segment", not bad, "; ".join(bad)))
         for q in _QUANTITIES:
@@ -128,19 +135,20 @@ def steps_checks(res: CompareResult, case: str = "steps") -> list[tuple[str, str
     return out
 
 
-def robustness_checks(res: CompareResult, case: str) -> list[tuple[str, str, bool, str]]:
-    """Issue 17's criterion on a robustness case, per plant: the adaptive loop's ISE after the
-    transient and its p5–p95 below those of the design for the known network (``optimum``)."""
+def robustness_checks(res: CompareResult, case: str, entry: str = ADAPTIVE) -> list[tuple[str, str, bool, str]]:
+    """Issue 17's criterion on a robustness case for a self-tuning ``entry``, per plant: its ISE
+    after the transient and its p5–p95 below those of the design for the known network
+    (``optimum``)."""
     out = []
     for plant in res.plants:
-        if res.row(case, ADAPTIVE, plant) is None or res.row(case, FIXED, plant) is None:
+        if res.row(case, entry, plant) is None or res.row(case, FIXED, plant) is None:
             continue
         for key, text in (("ise_after", "ISE after the transient"), (None, "p5–p95 of q")):
             if key is None:
                 a, b = (_mean(res, case, e, plant, "q_p95") - _mean(res, case, e, plant, "q_p5")
-                        for e in (ADAPTIVE, FIXED))
+                        for e in (entry, FIXED))
             else:
-                a, b = (_mean(res, case, e, plant, key) for e in (ADAPTIVE, FIXED))
+                a, b = (_mean(res, case, e, plant, key) for e in (entry, FIXED))
             out.append((plant, f"{text} below `{FIXED}`'s", a < b, f"{fmt(a, '.4g')} vs {fmt(b, '.4g')}"))
     return out
 
@@ -152,20 +160,33 @@ def adaptive_lines(checks: Sequence[tuple[str, str, bool, str]]) -> list[str]:
 
 
 def steps_section(res: CompareResult, case: str = "steps") -> list[str]:
-    """The step scenario's tables and the criteria checked (markdown lines)."""
+    """The step scenario's tables and the criteria checked for each self-tuning entry (markdown
+    lines)."""
     out = [f"Per segment, from {SEGMENT_OFFSET:g} s after each step to the next (mean over the seeds "
            "of each run's percentiles; w = p95 − p5):", "", segments_table(res, case), ""]
-    if any(res.row(case, ADAPTIVE, p) is not None for p in res.plants):
-        out += ["The adaptive loop's estimates against the truth (median over the segment from "
+    for e in adaptive_entries(res, case):
+        label = f"`{e}` ({ENTRIES[e].label})"
+        out += [f"The estimates of {label} against the truth (median over the segment from "
                 f"{SEGMENT_OFFSET:g} s after its step, mean over the seeds; max: the largest error "
-                "there in any seed):", "", estimates_table(res, case), ""]
-        out += ["Issue 17's criteria:", ""] + adaptive_lines(steps_checks(res, case)) + [""]
+                "there in any seed):", "", estimates_table(res, case, e), ""]
+        out += [f"Issue 17's criteria for {label}:", ""] + adaptive_lines(steps_checks(res, case, e)) + [""]
+    return out
+
+
+def robustness_section(res: CompareResult, case: str) -> list[str]:
+    """The robustness criteria for each self-tuning entry (markdown lines; none without one)."""
+    out = []
+    for e in adaptive_entries(res, case):
+        checks = robustness_checks(res, case, e)
+        if checks:
+            out += [f"Issue 17's criteria for `{e}` ({ENTRIES[e].label}), against the design for the "
+                    "network the controller knows:", ""] + adaptive_lines(checks) + [""]
     return out
 
 
 def plot_steps(res: CompareResult, case: str, path) -> bool:
     """The step scenario's figure (one PNG at ``path``): per plant the queue of each controller
-    (first seed) and, below, the adaptive loop's estimates N̂, Ĉ, T̂p over the truth.  False
+    (first seed) and, below, the first self-tuning entry's estimates N̂, Ĉ, T̂p over the truth.  False
     when no trace of the case is in ``res``."""
     import numpy as np
 
@@ -189,7 +210,8 @@ def plot_steps(res: CompareResult, case: str, path) -> bool:
         ax.set_title(f"{plant} plant (seed {seed})")
         ax.set_ylabel("q [packets]")
         ax.legend(fontsize=7, loc="upper right")
-        tr = res.traces.get((case, ADAPTIVE, plant, seed), {})
+        tr = next((res.traces[(case, e, plant, seed)] for e in adaptive_entries(res, case)
+                   if (case, e, plant, seed) in res.traces), {})
         for i, (q, unit) in enumerate((("N", "flows"), ("C", "packets/s"), ("Tp", "s"))):
             ax = axes[i + 1, j]
             if segs:

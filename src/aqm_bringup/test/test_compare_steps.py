@@ -99,3 +99,21 @@ def test_the_adaptive_controller_on_the_step_and_robustness_cases(tmp_path, caps
 def test_the_stat_keeps_the_largest_value():
     assert Stat.of([0.02, 0.07, None]).max == 0.07 and Stat.of([0.5, 0.5]).max == 0.5
     assert np.isnan(Stat.of([None]).max)
+
+
+def test_adaptive_packet_is_the_packet_profile_with_adapt_on(tmp_path, capsys):
+    """The `adaptive_packet` controller: the packet profile's design (its tuner values, its
+    anti-windup) for the network the controller knows; the tuner values its loop runs with."""
+    from aqm_tuner.profiles import PROFILES
+
+    argv = ["compare", "--cases", "steps", "--laws", "adaptive_packet", "--plants", "fluid", "--seeds", "1",
+            "--duration", "12", "--out", str(tmp_path / "cmp"), "--workers", "1", "--json", "--no-plot",
+            "--doc", str(tmp_path / "r.md")]
+    assert main(argv) == 0
+    got = json.loads(capsys.readouterr().out)
+    d = got["designs"]["steps"]["adaptive_packet"]
+    prof = PROFILES["packet"]
+    assert d["info"]["adapt"] and d["info"]["tuner_values"] == dict(prof.tuner)
+    assert all(d["values"][k] == v for k, v in prof.controller.items())
+    assert d["info"]["rule"].startswith("the `packet` profile's design for the network it knows")
+    assert got["rows"][0]["metrics"]["q_p50"]["mean"] > 0
