@@ -24,6 +24,7 @@ __all__ = ["segment_names", "segments_table", "adaptive_entries", "estimates_tab
 #: the controller knows, the robust design over the case's box
 ADAPTIVE, FIXED, ROBUST = "adaptive", "optimum", "robust"
 _QUANTITIES = ("N", "C", "Tp")
+_PLANT_NAMES = {"fluid": "fluid", "flows": "per-flow", "packet": "packet-level"}
 
 
 def _md(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -207,7 +208,7 @@ def plot_steps(res: CompareResult, case: str, path) -> bool:
                 ax.plot(tr["t"], tr["q"], lw=0.8, color=f"C{k}", label=ENTRIES[e].label)
         ax.axhline(res.networks.get(case, {}).get("nominal", [0, 0, 0, 100.0])[3], color="k", ls=":", lw=0.8)
         ax.set_ylim(0, 300)
-        ax.set_title(f"{plant} plant (seed {seed})")
+        ax.set_title(f"{_PLANT_NAMES.get(plant, plant)} plant (seed {seed})")
         ax.set_ylabel("q [packets]")
         ax.legend(fontsize=7, loc="upper right")
         tr = next((res.traces[(case, e, plant, seed)] for e in adaptive_entries(res, case)
