@@ -18,6 +18,7 @@
 #include <cstdint>
 #include <deque>
 #include <string>
+#include <unordered_map>
 #include <vector>
 
 namespace aqm_packet
@@ -304,6 +305,7 @@ struct PlantConfig
     bool cubic = false;             // congestion control: NewReno (false) or Cubic (true)
     bool ecn = true;
     double drop_above = 1.0;        // p above this: drop instead of mark
+    double flows_window = 2.0;      // FlowsSeen(): a flow silent this long is gone [s]
     double access_ratio = 100.0;    // access and reverse links run this many times faster than C
     uint32_t seed = 0;              // ns-3 run number
     std::vector<double> start_times; // [s], one per initial flow
@@ -322,6 +324,7 @@ class Plant
     {
         m_cfg = cfg;
         m_counters = Counters();
+        m_flowSeen.clear();
         RngSeedManager::SetSeed(1);
         RngSeedManager::SetRun(cfg.seed + 1);
         Config::SetDefault("ns3::TcpSocket::SegmentSize", UintegerValue(cfg.mss));
@@ -499,6 +502,30 @@ class Plant
 
     uint32_t ActiveFlows() const { return static_cast<uint32_t>(m_active.size()); }
 
+    // the flows open at the router now, as a router's connection tracking counts them: a flow
+    // (the queue disc item's 5-tuple hash, as a flow-aware router keys its flows) is open from its
+    // first packet to its FIN or RST, or until it has been silent for flows_window seconds
+    double FlowsSeen()
+    {
+        int64_t now = Simulator::Now().GetNanoSeconds();
+        int64_t w = std::llround(m_cfg.flows_window * 1e9);
+        uint32_t open = 0;
+        for (auto it = m_flowSeen.begin(); it != m_flowSeen.end();)
+        {
+            const FlowSeen& f = it->second;
+            if (f.closed >= 0 || now - f.last >= w)
+            {
+                // closed: kept one window for its stragglers (in flight at its RST); silent: gone
+                int64_t end = f.closed >= 0 ? f.closed : f.last;
+                it = now - end >= w ? m_flowSeen.erase(it) : std::next(it);
+                continue;
+            }
+            ++open;
+            ++it;
+        }
+        return static_cast<double>(open);
+    }
+
     const Counters& GetCounters() const { return m_counters; }
 
     // mean congestion window and mean bytes in flight over the flows whose connection is
@@ -534,6 +561,7 @@ class Plant
         m_active.clear();
         m_started.clear();
         m_listen = nullptr;
+        m_flowSeen.clear();
         Simulator::Destroy();
     }
 
@@ -665,15 +693,45 @@ class Plant
     // the queue disc's trace sources: every packet arriving at the router is enqueued or
     // dropped before the enqueue (a drop with the disc full is an overflow, any other an
     // early drop); a mark is counted when the disc marks
-    void OnEnqueue(Ptr<const QueueDiscItem>)
+    void OnEnqueue(Ptr<const QueueDiscItem> item)
     {
         m_counters.arrivals++;
+        Seen(item);
         m_arrivalTimes.push_back(Simulator::Now());
     }
 
-    void OnDrop(Ptr<const QueueDiscItem>, const char*)
+    // a packet of a flow arrives at the router (queued or dropped): FlowsSeen's flow table
+    void Seen(Ptr<const QueueDiscItem> item)
+    {
+        int64_t now = Simulator::Now().GetNanoSeconds();
+        TcpHeader tcp;
+        uint8_t flags = item->GetPacket()->PeekHeader(tcp) ? tcp.GetFlags() : 0;
+        auto [it, fresh] = m_flowSeen.try_emplace(item->Hash(0));
+        FlowSeen& f = it->second;
+        if (!fresh && f.closed >= 0)
+        {
+            if (!(flags & TcpHeader::SYN))
+            {
+                return;                    // a straggler of a closed flow (in flight at its RST)
+            }
+            fresh = true;                  // a new connection on the same 5-tuple
+        }
+        if (fresh)
+        {
+            f.first = now;
+            f.closed = -1;
+        }
+        f.last = now;
+        if (flags & (TcpHeader::FIN | TcpHeader::RST))
+        {
+            f.closed = now;
+        }
+    }
+
+    void OnDrop(Ptr<const QueueDiscItem> item, const char*)
     {
         m_counters.arrivals++;
+        Seen(item);
         if (m_disc->GetNPackets() >= m_limit)
         {
             m_counters.overflow_drops++;
@@ -746,6 +804,13 @@ class Plant
     std::vector<Ptr<TcpSocketBase>> m_flows;
     std::vector<bool> m_started;
     std::vector<std::size_t> m_active; // indices into m_flows, in start order
+    struct FlowSeen
+    {
+        int64_t first = 0;   // its first packet [ns]
+        int64_t last = 0;    // its last packet [ns]
+        int64_t closed = -1; // its FIN or RST [ns] (-1: open)
+    };
+    std::unordered_map<uint32_t, FlowSeen> m_flowSeen; // flow hash -> FlowsSeen's record
     uint32_t m_discPackets = 0;
     uint32_t m_devicePackets = 0;
     Time m_lastChange{0};
