@@ -84,7 +84,7 @@ def packet_options(values: Mapping[str, Any]) -> dict[str, Any]:
     return dict(sample_period=values["sample_period"], tcp=values["packet_tcp"],
                 ecn=values["packet_ecn"], drop_above=values["packet_drop_above"],
                 packet_size=values["packet_size"], start_spread=values["packet_start_spread"],
-                seed=values["seed"])
+                seed=values["seed"], rto=values.get("packet_rto", "ns3"))
 
 
 class PacketModel:
@@ -126,7 +126,7 @@ class PacketModel:
                  sample_period: float, q_init: float = 0.0, W_init: float = 1.0, p_init: float = 0.0,
                  W_max: float = 1000.0, tcp: str = "newreno", ecn: bool = True,
                  drop_above: float = 1.0, packet_size: int = 1500, start_spread: float = 1.0,
-                 seed: int = 0, rng: np.random.Generator | None = None,
+                 seed: int = 0, rto: str = "ns3", rng: np.random.Generator | None = None,
                  native: tuple[str, Mapping[str, Any]] | None = None) -> None:
         global _current
         check_packet_values(dict(q_init=q_init, Tp_spread=0.0, buffer=buffer, packet_size=packet_size))
@@ -159,6 +159,9 @@ class PacketModel:
         cfg.ecn = bool(ecn)
         cfg.drop_above = float(drop_above)
         cfg.seed = int(seed)
+        if rto not in ("ns3", "linux"):
+            raise ParameterError(f"packet_rto = {rto!r} is not allowed: must be one of 'ns3', 'linux'")
+        cfg.rto_linux = rto == "linux"
         starts = rng.uniform(0.0, float(start_spread), n) if start_spread > 0 else np.zeros(n)
         import cppyy
 

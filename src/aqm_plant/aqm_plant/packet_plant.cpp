@@ -304,6 +304,7 @@ struct PlantConfig
     bool cubic = false;             // congestion control: NewReno (false) or Cubic (true)
     bool ecn = true;
     double drop_above = 1.0;        // p above this: drop instead of mark
+    bool rto_linux = false;         // retransmission timer: ns-3's RFC 6298 one (false) or Linux's
     double access_ratio = 100.0;    // access and reverse links run this many times faster than C
     uint32_t seed = 0;              // ns-3 run number
     std::vector<double> start_times; // [s], one per initial flow
@@ -330,6 +331,11 @@ class Plant
         Config::SetDefault("ns3::TcpSocket::SndBufSize", UintegerValue(cfg.max_window * cfg.mss));
         Config::SetDefault("ns3::TcpSocket::RcvBufSize", UintegerValue(cfg.max_window * cfg.mss));
         Config::SetDefault("ns3::TcpSocketBase::UseEcn", StringValue(cfg.ecn ? "On" : "Off"));
+        // RTO = max(MinRto, SRTT + max(ClockGranularity, 4 RTTVAR)): ns-3's defaults (1 s, 1 ms), or
+        // Linux's timer (rto_min 200 ms, and 200 ms as the floor of its variance term)
+        Config::SetDefault("ns3::TcpSocketBase::MinRto", TimeValue(cfg.rto_linux ? MilliSeconds(200) : Seconds(1)));
+        Config::SetDefault("ns3::TcpSocketBase::ClockGranularity",
+                           TimeValue(cfg.rto_linux ? MilliSeconds(200) : MilliSeconds(1)));
 
         m_nodes.Create(3); // 0 = S (senders), 1 = R (router), 2 = D (receivers)
         InternetStackHelper stack;

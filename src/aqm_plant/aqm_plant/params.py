@@ -126,6 +126,10 @@ PLANT_PARAMS: list[ParamSpec] = [
         "these); the TCP payload is packet_size - 54", "bytes", min=100, max=65535),
     _ro("packet_start_spread", 1.0, "packet and linux models: the initial flows start at uniform random times "
         "in [0, packet_start_spread]", "s", min=0.0),
+    _ro("packet_rto", "ns3", "packet model: the senders' retransmission timer: 'ns3' (ns-3's RFC 6298 "
+        "timer, RTO = SRTT + max(1 ms, 4 RTTVAR), at least 1 s) or 'linux' (as Linux sets it: RTO = SRTT "
+        "+ max(200 ms, 4 RTTVAR), at least 200 ms; docs/plant.md); the other models ignore it",
+        choices=("ns3", "linux")),
     # the Linux model (kernel TCP in network namespaces; docs/plant.md, "The Linux model")
     _ro("linux_tcp", "reno", "linux model: the senders' congestion control, set on each socket "
         "(TCP_CONGESTION)", choices=("reno", "cubic", "bbr")),
@@ -174,6 +178,8 @@ PLANT_PARAMS: list[ParamSpec] = [
         "the noise is redrawn every this many seconds (Simulink Random Number block default 0.1 s; 5 s "
         "keeps TCP connections alive for many round trips, docs/plant.md); a whole number of dt steps", "s",
         min=0.0, min_exclusive=True, max=TIME_MAX),
+    _ro("robust_Tp_slew", 0.0, "paper_robustness: Tp moves towards each new value at most this fast "
+        "instead of jumping (0: jumps; 0.1 in the physical case, docs/plant.md)", "s/s", min=0.0, max=1e3),
 ]
 
 

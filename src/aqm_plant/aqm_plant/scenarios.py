@@ -22,7 +22,10 @@ dt steps takes effect exactly then.
   the paper's numbers, which stay more than 3 standard deviations away), and
   ``xi`` to [-XI_MAX, XI_MAX] (probability 2e-9 per draw), so that the range of
   each quantity, :func:`robust_range`, is finite and the plant can bound what
-  it allocates before it starts.
+  it allocates before it starts.  With ``robust_Tp_slew`` > 0 [s/s] Tp does not
+  jump to each new value: it moves towards it at that rate, in steps of
+  :data:`SLEW_STEP` (a route whose length changes no faster than that; the
+  physical case, :data:`TP_SLEW_PACKET`); 0 (the default) keeps the jumps.
 
 Each quantity has its own random stream (``numpy.random.SeedSequence(seed)``
 spawned), drawn in blocks: the profile depends only on the seed and the
@@ -38,8 +41,8 @@ import numpy as np
 
 from aqm_common.timeutil import sec_to_ns
 
-__all__ = ["QUANTITIES", "LIMITS", "XI_MAX", "HOLD_DEFAULT", "HOLD_PACKET", "scenario_events", "profile",
-           "pulse", "robust_streams", "robust_range", "churn"]
+__all__ = ["QUANTITIES", "LIMITS", "XI_MAX", "HOLD_DEFAULT", "HOLD_PACKET", "TP_SLEW_PACKET", "SLEW_STEP",
+           "scenario_events", "profile", "pulse", "robust_streams", "robust_range", "churn"]
 
 QUANTITIES = ("N", "C", "Tp")
 #: lower clip of each quantity in the random scenario
@@ -56,6 +59,13 @@ HOLD_DEFAULT = 0.1
 #: and Tp (10 s on, 10 s off) still see two draws each.  At 0.1 s the median flow lives less than
 #: a round trip, and about 30 connections start and 30 reset every second (:func:`churn`).
 HOLD_PACKET = 5.0
+#: the largest rate of change of Tp [s/s] in the physical robustness case (``robust_Tp_slew``): a
+#: change of Tp spread over time at 0.1 s per second moves the round trip by at most 10 % of
+#: R0 = 1.2 s within one round trip, so the senders' RTT estimators follow it (a jump of 0.2-0.5 s,
+#: beyond R0's retransmission timer, makes every flow time out at once); a 0.2 s pulse edge takes 2 s
+TP_SLEW_PACKET = 0.1
+#: the time step [s] of a slewing Tp: one change event every 10 ms (1 ms of Tp at 0.1 s/s)
+SLEW_STEP = 0.01
 
 
 def pulse(t, period: float, amplitude: float, duty: float = 0.5):
@@ -145,6 +155,38 @@ def _robust_events(values: Mapping[str, Any], seed: int) -> Iterator[tuple[int, 
         t = nxt
 
 
+def _slewed(events: Iterator[tuple[int, dict[str, float]]], Tp0: float, rate: float
+            ) -> Iterator[tuple[int, dict[str, float]]]:
+    """``events`` with Tp moving towards each new value at ``rate`` [s/s] instead of jumping: a Tp
+    event every :data:`SLEW_STEP` while it moves (on the grid of that step from its start), the
+    other quantities' events as they are, in time order."""
+    step_ns = sec_to_ns(SLEW_STEP)
+    per_step = rate * SLEW_STEP
+    current, target = float(Tp0), float(Tp0)
+    nxt = next(events, None)
+    t = 0
+    while nxt is not None:
+        t_ev, ev = nxt
+        # the slew's steps before the next event
+        while current != target and t + step_ns < t_ev:
+            t += step_ns
+            current = (min(current + per_step, target) if target > current
+                       else max(current - per_step, target))
+            yield t, {"Tp": current}
+        t = t_ev
+        out = {k: v for k, v in ev.items() if k != "Tp"}
+        if "Tp" in ev:
+            target = float(ev["Tp"])
+            if t_ev == 0:
+                current = target           # the scenario's first value holds from t = 0
+            elif current != target:
+                current = (min(current + per_step, target) if target > current
+                           else max(current - per_step, target))
+            out["Tp"] = current
+        yield t_ev, out
+        nxt = next(events, None)
+
+
 def scenario_events(values: Mapping[str, Any]) -> Iterator[tuple[int, dict[str, float]]]:
     """The change events of the scenario named by ``values["scenario"]``.
 
@@ -157,7 +199,9 @@ def scenario_events(values: Mapping[str, Any]) -> Iterator[tuple[int, dict[str, 
     if name == "steps":
         return _step_events(values)
     if name == "paper_robustness":
-        return _robust_events(values, values["seed"])
+        events = _robust_events(values, values["seed"])
+        rate = float(values.get("robust_Tp_slew", 0.0))
+        return _slewed(events, values["Tp"], rate) if rate > 0 else events
     raise ValueError(f"scenario = {name!r} is not allowed: must be one of "
                      "'constant', 'steps', 'paper_robustness'")
 
@@ -191,10 +235,13 @@ def churn(values: Mapping[str, Any], duration: float, step: float = 0.01) -> dic
     (at least 1): ``flow_starts`` and ``flow_stops`` per second (connections started
     and reset), ``median_flow_life`` [s] of the flows started during the run (those
     still running at the end left out), ``N_changes`` and ``Tp_changes`` per second
-    (changes of the rounded N and of Tp).
+    (changes of the rounded N and of Tp's value to reach: each draw and pulse edge), and
+    ``Tp_rate_max`` [s/s], the fastest change of Tp between two samples (a jump shows as its
+    size over ``step``; a slewing Tp, ``robust_Tp_slew``, as that rate).
     """
     t = np.arange(0.0, float(duration), float(step))
     pr = profile(values, t)
+    targets = profile({**values, "robust_Tp_slew": 0.0}, t)["Tp"]
     n = np.maximum(np.round(pr["N"]), 1.0).astype(int)
     dn = np.diff(n)
     lives = []
@@ -210,4 +257,5 @@ def churn(values: Mapping[str, Any], duration: float, step: float = 0.01) -> dic
             "flow_stops": float(-dn[dn < 0].sum() / duration),
             "median_flow_life": float(np.median(lives)) if lives else math.nan,
             "N_changes": float(np.count_nonzero(dn) / duration),
-            "Tp_changes": float(np.count_nonzero(np.diff(pr["Tp"])) / duration)}
+            "Tp_changes": float(np.count_nonzero(np.diff(targets)) / duration),
+            "Tp_rate_max": float(np.max(np.abs(np.diff(pr["Tp"]))) / step) if t.size > 1 else 0.0}

@@ -8,7 +8,8 @@ import pytest
 
 from aqm_common.params import ParameterError, resolve
 from aqm_plant.params import PLANT_PARAMS, check_plant_values
-from aqm_plant.scenarios import HOLD_DEFAULT, HOLD_PACKET, churn, profile, pulse, scenario_events
+from aqm_plant.scenarios import (HOLD_DEFAULT, HOLD_PACKET, SLEW_STEP, TP_SLEW_PACKET, churn, profile, pulse,
+                                  scenario_events)
 from aqm_plant.simulator import PlantSimulator
 
 
@@ -144,7 +145,8 @@ def test_churn_counts_the_connections_a_scenario_starts_and_resets():
     got = churn(v, 30.0)
     assert got == {"flow_starts": pytest.approx(5 / 30), "flow_stops": pytest.approx(3 / 30),
                    "median_flow_life": pytest.approx(10.0), "N_changes": pytest.approx(2 / 30),
-                   "Tp_changes": pytest.approx(1 / 30)}
+                   "Tp_changes": pytest.approx(1 / 30),
+                   "Tp_rate_max": pytest.approx((0.5 - v["Tp"]) / 0.01)}
 
 
 def test_the_hold_time_of_the_robustness_scenario():
@@ -162,3 +164,33 @@ def test_the_hold_time_of_the_robustness_scenario():
     assert fast["flow_starts"] > 25 and fast["median_flow_life"] < 1.2
     assert slow_c["flow_starts"] < 1.0 and slow_c["median_flow_life"] >= 8 * 1.2 * 0.99
     assert slow_c["Tp_changes"] == pytest.approx(1 / HOLD_PACKET, rel=0.05)
+
+
+def test_a_slewing_tp_moves_at_most_at_its_rate_and_reaches_every_value():
+    """robust_Tp_slew: Tp moves towards each draw (and pulse edge) at that rate in SLEW_STEP steps,
+    reaches the value a jump would have reached when the hold leaves it time to, and never leaves
+    the range the jumps span; N and C are the jumping scenario's, event for event."""
+    base = resolve(PLANT_PARAMS, {"scenario": "paper_robustness", "seed": 3,
+                                  "robust_resample_period": HOLD_PACKET})
+    slew = {**base, "robust_Tp_slew": TP_SLEW_PACKET}
+    t = np.arange(0.0, 120.0, SLEW_STEP)
+    jump, moved = profile(base, t), profile(slew, t)
+    steps = np.abs(np.diff(moved["Tp"]))
+    assert steps.max() == pytest.approx(TP_SLEW_PACKET * SLEW_STEP, rel=1e-9)   # the rate, never more
+    assert moved["Tp"].min() >= jump["Tp"].min() - 1e-12 and moved["Tp"].max() <= jump["Tp"].max() + 1e-12
+    assert moved["Tp"][0] == jump["Tp"][0]                                        # no slew from t = 0
+    # where the value to reach has held for longer than the slew needs, it is reached
+    gap = np.abs(moved["Tp"] - jump["Tp"])
+    settled, last_change = [], 0
+    for k in range(1, t.size):
+        if jump["Tp"][k] != jump["Tp"][k - 1]:
+            last_change = k
+        need = abs(jump["Tp"][k] - moved["Tp"][last_change]) / TP_SLEW_PACKET
+        if (k - last_change) * SLEW_STEP > need + 2 * SLEW_STEP:
+            settled.append(gap[k])
+    assert settled and max(settled) < 1e-12
+    np.testing.assert_array_equal(moved["N"], jump["N"])
+    np.testing.assert_array_equal(moved["C"], jump["C"])
+    c = churn(slew, 200.0)
+    assert c["Tp_rate_max"] == pytest.approx(TP_SLEW_PACKET) and churn(base, 200.0)["Tp_rate_max"] > 10
+    assert c["Tp_changes"] == churn(base, 200.0)["Tp_changes"]            # the values to reach are the same
