@@ -13,6 +13,15 @@ default when ns-3 is installed, else the per-flow model):
    ``--amplitude`` x that p is added to the controller's p; ``--discard`` periods
    let the transient pass, then ``--periods`` periods are measured.
 
+Meanwhile the router measures the network itself (:mod:`aqm_bringup.calibrate_network`:
+:class:`aqm_tuner.estimator.NetworkEstimator` on what a router observes: C from what its
+link serves while busy, N from the flows it sees, Tp from passive RTT samples less the
+queueing delay), over the unexcited and the measured stretch.  The network the tuner is
+told (``--N --C --Tp --q0``, or a stack config's tuner section, ``--config``) designs the
+experiment's controller and plans the excitation; the plant may run another one (a
+config's plant section, ``--set aqm_plant.N=...``), as a real one does.  The fits are
+relative to the fluid model of the network the router measured.
+
 From q and p the joint input-output estimate gives the plant's frequency response
 at the excited lines with 95 % intervals, the fluid model's linearisation is fitted
 to it (the gain factor and the extra delay; and with the TCP pole free), and the
@@ -151,7 +160,7 @@ class Plan:
     values: dict             # node -> parameter values (validated stack config)
     controller: dict         # the law's values during the experiment
     rule: str                # how the controller was made
-    network: tuple           # N, C, Tp, q0
+    network: tuple           # N, C, Tp, q0: the network the tuner is told
     sample_period: float
     settle: float
     equilibrium: float
@@ -161,6 +170,13 @@ class Plan:
     lines: int
     omega_max: float
     amplitude: float
+    config: str | None = None    # the stack config it was read from, if any
+
+    @property
+    def plant_network(self) -> tuple:
+        """(N, C, Tp) the simulated plant runs (for comparison only: a real plant has none)."""
+        pl = self.values[PLANT_NODE]
+        return tuple(float(pl[k]) for k in ("N", "C", "Tp"))
 
     @property
     def samples(self) -> int:
@@ -181,21 +197,24 @@ def plan_experiment(options: Mapping[str, Any], overrides: Sequence = ()) -> Pla
     from .closed_loop import tuned_controller_values
     from .stack_config import load_stack_config
 
+    from .stack_config import find_config
+
     opts = {name: validate(spec, options.get(name, spec.default)) for name, spec in FLAGS.items()}
-    net = {k: options[k] for k in NETWORK_FLAGS}
-    # the network, model and seed of the flags, then the --set overrides (the last one wins)
+    path = options.get("config")
+    # the network of the flags (without a config: the defaults) is the tuner's and the plant's; a
+    # config's sections are the network the tuner is told and the one the plant runs
+    net = {k: options.get(k) for k in NETWORK_FLAGS}
+    if path is None:
+        net = {k: NETWORK_DEFAULTS[k] if v is None else v for k, v in net.items()}
     items = [(f"--{k}", f"{node}.{k}={v!r}") for node in (PLANT_NODE, TUNER_NODE) for k, v in net.items()
-             if not (node == PLANT_NODE and k == "q0")]
+             if v is not None and not (node == PLANT_NODE and k == "q0")]
     items += [(f"--model {options['model']}", f"{PLANT_NODE}.model={options['model']}"),
               (f"--seed {options['seed']}", f"{PLANT_NODE}.seed={int(options['seed'])}"),
               ("(run as long as the experiment)", f"{PLANT_NODE}.duration=0.0"),
               ("(the tuner designs at start)", f"{TUNER_NODE}.auto_push=true")]
     items += [(f"--set {text}", text) for text in overrides]
-    config = load_stack_config(None, items)
+    config = load_stack_config(find_config(path) if path is not None else None, items)
     net = {k: float(config.tuner[k]) for k in NETWORK_FLAGS}
-    if any(config.plant[k] != net[k] for k in ("N", "C", "Tp")):
-        raise ParameterError("the plant's N, C, Tp must be the network the tuner designs for and the "
-                             "fluid model is compared with: set them with --N, --C, --Tp, not --set")
     T = float(config.plant["sample_period"])
     if config.tuner["sample_period"] != T:      # the tuner designs for the loop that runs
         config.values[TUNER_NODE]["sample_period"] = T
@@ -225,7 +244,7 @@ def plan_experiment(options: Mapping[str, Any], overrides: Sequence = ()) -> Pla
                              "(a longer --period or a higher --omega-max makes room)")
     plan = Plan(config.values, ctl, rule, tuple(float(v) for v in net.values()), T, opts["settle"],
                 opts["equilibrium"] or period, float(period), opts["periods"], opts["discard"], opts["lines"],
-                float(omega_max), opts["amplitude"])
+                float(omega_max), opts["amplitude"], None if path is None else str(path))
     if plan.samples > MAX_SAMPLES:
         raise ParameterError(f"the experiment would last {plan.duration:g} s = {plan.samples} samples: "
                              f"must be <= {MAX_SAMPLES} samples (fewer --periods, a shorter --period)")
@@ -234,11 +253,13 @@ def plan_experiment(options: Mapping[str, Any], overrides: Sequence = ()) -> Pla
 
 def run_experiment(plan: Plan, progress: Callable[[float, float], None] | None = None,
                    delay_samples: int = 0):
-    """Run the experiment in-process; returns ``(trace, excitation, excitation_start [s])``.
+    """Run the experiment in-process; returns ``(trace, excitation, excitation_start [s], keys)``.
 
     The trace's columns: ``t``, ``q``, ``p`` (the controller's p plus the excitation, as
-    the estimate sees it), ``r``, ``u`` (the controller's own output) and ``clamped`` (1
-    where p + r left [0, 1]).  ``delay_samples``: the router applies each p that many
+    the estimate sees it), ``r``, ``u`` (the controller's own output), ``clamped`` (1
+    where p + r left [0, 1]) and the router's observations of each sample
+    (:data:`aqm_bringup.calibrate_network.OBSERVATION_COLUMNS`); ``keys``: what each
+    observation key was made of (:attr:`aqm_bringup.calibrate_network.RouterView.keys`).  ``delay_samples``: the router applies each p that many
     samples later (a known latency between the controller and the plant, which the fit
     finds as extra delay; 0 in ``aqm calibrate``).  ``progress(t, duration)`` is called
     at the start and then every 10 s of wall time.
@@ -247,10 +268,13 @@ def run_experiment(plan: Plan, progress: Callable[[float, float], None] | None =
     from aqm_plant.simulator import PlantSimulator
     from aqm_tuner.identify import odd_multisine
 
+    from .calibrate_network import RouterView, observation_columns
     from .trace import Trace
 
     T = plan.sample_period
     sim = PlantSimulator(plan.values[PLANT_NODE])
+    router = RouterView(T)
+    observations = []
     law = make_law(plan.controller)
     n_total = plan.samples
     k_eq = int(round(plan.settle / T))
@@ -269,6 +293,7 @@ def run_experiment(plan: Plan, progress: Callable[[float, float], None] | None =
                                        seed=int(plan.values[PLANT_NODE]["seed"]))
             r = excitation.signal()
         s = sim.sample()
+        observations.append(router.observe(s))
         u = law.update(s["t"], s["q"])
         rk = r[(k - k_ex) % r.size] if r is not None else 0.0
         p = u + rk
@@ -285,18 +310,38 @@ def run_experiment(plan: Plan, progress: Callable[[float, float], None] | None =
         if progress is not None and time.monotonic() >= next_report:
             progress(s["t"], plan.duration)
             next_report = time.monotonic() + 10.0
-    return Trace(cols), excitation, k_ex * T
+    cols.update(observation_columns(observations))
+    return Trace(cols), excitation, k_ex * T, dict(router.keys)
+
+
+def measure(trace, plan: Plan, keys: Mapping[str, str]) -> dict:
+    """The network as the router measured it from the equilibrium stretch to the end of the trace
+    (:func:`aqm_bringup.calibrate_network.measure_network`)."""
+    from .calibrate_network import measure_network
+
+    start = int(round(plan.settle / plan.sample_period))
+    return measure_network(trace.columns, start, len(trace), keys)
 
 
 # ---------------------------------------------------------------------------- the estimate
-def analyse(data: CalibrationData, plan: Plan, *, software: Mapping[str, str] | None = None):
-    """The :class:`aqm_tuner.calibration.Calibration` of a run (checked as a file is)."""
+def analyse(data: CalibrationData, plan: Plan, *, measured: Mapping | None = None,
+            software: Mapping[str, str] | None = None):
+    """The :class:`aqm_tuner.calibration.Calibration` of a run (checked as a file is).
+
+    ``measured``: the network the router measured (:func:`measure`), to which the fits are
+    relative (the file's ``network``; version 2); None: the told network (a version 1 file).
+    """
     from aqm_plant.params import PLANT_PARAMS
     from aqm_tuner.calibration import make_calibration
     from aqm_tuner.identify import closed_loop_response, fit_plant, queue_noise
     from aqm_tuner.linear_model import operating_point
 
-    op = operating_point(*plan.network)
+    network = plan.network if measured is None else (
+        *(float(measured[k].value) for k in ("N", "C", "Tp")), plan.network[3])
+    try:
+        op = operating_point(*network)
+    except ValueError as exc:
+        raise ParameterError(f"the network the router measured has no fluid model: {exc}") from None
     hold = plan.sample_period / 2.0            # the zero-order hold of the sampled loop
     frf = closed_loop_response(data.q, data.p, data.excitation)
     # the equilibrium's mean p and its standard error from 10 batch means
@@ -304,7 +349,9 @@ def analyse(data: CalibrationData, plan: Plan, *, software: Mapping[str, str] | 
     plant = plan.values[PLANT_NODE]
     defaults = {s.name: s.default for s in PLANT_PARAMS}
     return make_calibration(
-        network=plan.network, model=plant["model"], seed=int(plant["seed"]), frf=frf,
+        network=network, told=plan.network, measured=measured,
+        plant_network=plan.plant_network if measured is not None else None,
+        model=plant["model"], seed=int(plant["seed"]), frf=frf,
         fit=fit_plant(frf, op, hold=hold),
         pole_fit=fit_plant(frf, op, hold=hold, free=("gain_factor", "pole_factor", "extra_delay")),
         noise=queue_noise(data.q, data.excitation.period_samples), excitation=data.excitation,
@@ -410,10 +457,15 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
     from aqm_tuner.params import TUNER_PARAMS
 
     specs = {s.name: s for s in TUNER_PARAMS}
-    g = p.add_argument_group("the network (the plant runs it, the tuner designs for it, the fluid model "
-                             "is compared with it)")
+    g = p.add_argument_group("the network the tuner is told (and, without --config, the one the plant "
+                             "runs; the router measures the network itself)")
     for k in NETWORK_FLAGS:
-        g.add_argument(f"--{k}", metavar="X", help=f"{specs[k].describe()} (default {NETWORK_DEFAULTS[k]:g})")
+        g.add_argument(f"--{k}", metavar="X", help=f"{specs[k].describe()} (default {NETWORK_DEFAULTS[k]:g}, "
+                                                   "or the config's)")
+    g.add_argument("--config", metavar="FILE.yaml",
+                   help="a stack config: its tuner section is the network the tuner is told, its plant "
+                        "section the plant (e.g. config/paper_example.yaml: told N = 50, C = 300, Tp = 0.2, "
+                        "the plant 40, 250, 0.3); --N ... set both")
     p.add_argument("--model", metavar="NAME",
                    help="plant model: packet (default when ns-3 is installed), flows (the default "
                         "otherwise), fluid")
@@ -468,6 +520,9 @@ def _options(args) -> dict[str, Any]:
     out: dict[str, Any] = {}
     errors = []
     for k in NETWORK_FLAGS:
+        if getattr(args, k) is None:
+            out[k] = None                    # the config's, or the default
+            continue
         try:
             out[k] = float(_read(getattr(args, k), ParamSpec(k, NETWORK_DEFAULTS[k], specs[k].description,
                                                               specs[k].unit, min=specs[k].min,
@@ -475,6 +530,7 @@ def _options(args) -> dict[str, Any]:
                                  f"--{k}"))
         except ParameterError as exc:
             errors.append(str(exc))
+    out["config"] = args.config
     for name, spec in FLAGS.items():
         try:
             out[name] = _read(getattr(args, name), spec, "--" + name.replace("_", "-"))
@@ -529,9 +585,10 @@ def _summary(c) -> str:
     eq = c.equilibrium
     pf = c.pole_fit
     lines = [
-        f"== calibration of the {c.model} plant: N = {N:g}, C = {C:g} packets/s, Tp = {Tp:g} s, q0 = {q0:g} "
-        f"packets (seed {c.seed}); fluid model R0 = {c.operating_point.R0:.4g} s, W0 = "
+        f"== calibration of the {c.model} plant: N = {N:.4g}, C = {C:.4g} packets/s, Tp = {Tp:.4g} s, q0 = "
+        f"{q0:g} packets (seed {c.seed}); fluid model R0 = {c.operating_point.R0:.4g} s, W0 = "
         f"{c.operating_point.W0:.4g}, p0 = {c.operating_point.p0:.4g}, K = {c.operating_point.K:.4g}",
+        _networks_text(c),
         f"   excitation: odd multisine, {len(c.excitation.harmonics)} lines, period "
         f"{c.excitation.period:g} s, rms {c.excitation.rms:.3g} ({c.relative_rms:g} x the equilibrium p), "
         f"{frf.periods} periods measured; controller: {c.controller.get('rule', '')}",
@@ -556,6 +613,24 @@ def _summary(c) -> str:
     if clamped:
         lines.append(f"   note: p + excitation left [0, 1] at {clamped} samples (clamped)")
     return "\n".join(lines)
+
+
+def _networks_text(c) -> str:
+    """Which network the calibration is relative to: the router's measurement, the told one, the plant's."""
+    told = "N = {:g}, C = {:g} packets/s, Tp = {:g} s, q0 = {:g} packets".format(*c.told)
+    if c.measured is None:
+        return f"   the network: as told ({told}; a version {c.version} file, no measured network)"
+    m = c.measured
+
+    def est(e, spec):
+        return f"{fmt(e.value, spec)} [{fmt(e.low, spec)}, {fmt(e.high, spec)}]"
+
+    text = (f"   the network the router measured (t = {m['window'][0]:g} to {m['window'][1]:g} s): N = "
+            f"{est(m['N'], '.4g')}, C = {est(m['C'], '.5g')} packets/s, Tp = {est(m['Tp'], '.4g')} s; the "
+            f"tuner was told {told}")
+    if c.plant_network is not None:
+        text += "; the simulated plant ran N = {:g}, C = {:g} packets/s, Tp = {:g} s".format(*c.plant_network)
+    return text
 
 
 def _place(tmp_files: Sequence[tuple[Path, Path]]) -> None:
@@ -608,7 +683,7 @@ def run(args) -> int:
                 print(f"   figure       {f}")
         return 0
     if args.from_record:
-        trace, excitation, t_ex, plan = read_record(args.from_record)
+        trace, excitation, t_ex, plan, keys = read_record(args.from_record)
         options = {"model": plan.values[PLANT_NODE]["model"], "seed": plan.values[PLANT_NODE]["seed"]}
     else:
         options = _options(args)
@@ -621,7 +696,7 @@ def run(args) -> int:
     overlays = _load_overlays(args.overlay, plan.network)
     record = _writable(Path(args.record), "--record") if args.record else None
     if args.from_record:
-        return _finish(args, plan, trace, excitation, t_ex, out, fig, overlays, record, time.perf_counter())
+        return _finish(args, plan, trace, excitation, t_ex, keys, out, fig, overlays, record, time.perf_counter())
     if options["model"] == "packet":
         from aqm_plant.packet_ns3 import ensure
 
@@ -635,19 +710,25 @@ def run(args) -> int:
         f"up to {plan.omega_max:.3g} rad/s, period {plan.period:g} s, {plan.discard} + {plan.periods} "
         f"periods, rms {plan.amplitude:g} x the equilibrium p: {plan.duration:g} s simulated")
     start = time.perf_counter()
-    trace, excitation, t_ex = run_experiment(
+    trace, excitation, t_ex, keys = run_experiment(
         plan, progress=lambda t, d: say(f"   t = {t:6.0f} / {d:g} s ({time.perf_counter() - start:.0f} s wall)"))
-    return _finish(args, plan, trace, excitation, t_ex, out, fig, overlays, record, start)
+    return _finish(args, plan, trace, excitation, t_ex, keys, out, fig, overlays, record, start)
 
 
-def _finish(args, plan: Plan, trace, excitation, t_ex: float, out: Path, fig: Path | None, overlays,
-            record: Path | None, start: float) -> int:
+def _finish(args, plan: Plan, trace, excitation, t_ex: float, keys: Mapping[str, str] | None, out: Path,
+            fig: Path | None, overlays, record: Path | None, start: float) -> int:
     """Analyse a run, write its files (each whole or not at all), report."""
     k_eq = plan.settle
     data = data_from_trace(trace, excitation, t_ex, discard=plan.discard, periods=plan.periods,
                            equilibrium=(k_eq, k_eq + plan.equilibrium))
+    measured = None
+    if keys is None:
+        print("aqm calibrate: note: the record has no router observations (an older record): the fits are "
+              "relative to the told network (a version 1 file)", file=sys.stderr)
+    else:
+        measured = measure(trace, plan, keys)
     try:
-        cal = analyse(data, plan)
+        cal = analyse(data, plan, measured=measured)
     except ParameterError:
         raise
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
@@ -656,7 +737,7 @@ def _finish(args, plan: Plan, trace, excitation, t_ex: float, out: Path, fig: Pa
     if fig is not None:
         files.append((plot_calibration([cal, *overlays], fig), fig))
     if record is not None:
-        files.append((write_record(record, trace, excitation, t_ex, plan), record))
+        files.append((write_record(record, trace, excitation, t_ex, plan, keys), record))
     _place(files)
     if args.json:
         print(dumps(cal.to_dict()))
@@ -673,29 +754,37 @@ def _finish(args, plan: Plan, trace, excitation, t_ex: float, out: Path, fig: Pa
 RECORD_COLUMNS = ("t", "q", "p", "r", "u", "clamped")
 
 
-def write_record(path: Path, trace, excitation, t_ex: float, plan: Plan) -> Path:
-    """The experiment's samples and plan as an .npz (to a temporary name, returned)."""
+def write_record(path: Path, trace, excitation, t_ex: float, plan: Plan, keys: Mapping[str, str] | None) -> Path:
+    """The experiment's samples, the router's observations and the plan as an .npz (to a temporary
+    name, returned)."""
     import dataclasses
 
+    from .calibrate_network import OBSERVATION_COLUMNS
+
     meta = {"excitation": excitation.to_dict(), "excitation_start": t_ex,
-            "plan": {f.name: getattr(plan, f.name) for f in dataclasses.fields(plan)}}
+            "plan": {f.name: getattr(plan, f.name) for f in dataclasses.fields(plan)}, "keys": keys}
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.npz")
-    np.savez_compressed(tmp, meta=np.array(dumps(meta)),
-                        **{k: np.asarray(trace[k]) for k in RECORD_COLUMNS})
+    cols = RECORD_COLUMNS + (OBSERVATION_COLUMNS if keys is not None else ())
+    np.savez_compressed(tmp, meta=np.array(dumps(meta)), **{k: np.asarray(trace[k]) for k in cols})
     return tmp
 
 
 def read_record(path: str | os.PathLike):
-    """``(trace, excitation, excitation_start, plan)`` of a record file; ParameterError if it is none."""
+    """``(trace, excitation, excitation_start, plan, keys)`` of a record file (``keys`` None in a
+    record without the router's observations); ParameterError if it is none."""
     from aqm_common.jsonutil import from_json
     from aqm_tuner.identify import Multisine
 
     from .trace import Trace
 
+    from .calibrate_network import OBSERVATION_COLUMNS
+
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = from_json(str(z["meta"]))
-            cols = {k: np.asarray(z[k], dtype=float) for k in RECORD_COLUMNS}
+            keys = meta.get("keys")
+            names = RECORD_COLUMNS + (OBSERVATION_COLUMNS if keys is not None else ())
+            cols = {k: np.asarray(z[k], dtype=float) for k in names}
         plan_d = meta["plan"]
         plan = Plan(**{**plan_d, "network": tuple(plan_d["network"])})
         excitation = Multisine.from_dict(meta["excitation"])
@@ -705,7 +794,7 @@ def read_record(path: str | os.PathLike):
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ParameterError(f"--from-record {str(path)!r} is not a record of aqm calibrate: "
                              f"{type(exc).__name__}: {exc}") from None
-    return Trace(cols), excitation, t_ex, plan
+    return Trace(cols), excitation, t_ex, plan, keys
 
 
 def _atomic_text(path: Path, text: str) -> Path:

@@ -10,20 +10,23 @@ import time
 import numpy as np
 import pytest
 
-from aqm_bringup.calibrate import analyse, data_from_trace, plan_experiment, run_experiment
+from aqm_bringup.calibrate import analyse, data_from_trace, measure, plan_experiment, run_experiment
 from aqm_bringup.cli import main
 from aqm_tuner.calibration import load_calibration
 
 FLUID = ["calibrate", "--model", "fluid", "--periods", "3"]
 
 
-@pytest.mark.parametrize("g", [0.8, 1.3])
-def test_a_fluid_plant_of_known_gain_is_calibrated_within_3_percent(tmp_path, capsys, g):
+@pytest.mark.parametrize("g, told", [(0.8, ()), (1.3, ("--set", "aqm_tuner.N=50", "--set", "aqm_tuner.C=300",
+                                                         "--set", "aqm_tuner.Tp=0.2"))])
+def test_a_fluid_plant_of_known_gain_is_calibrated_within_3_percent(tmp_path, capsys, g, told):
     """The fluid plant with its gain scaled by g (fluid_gain_scale): the fitted gain factor, the
     one from the equilibrium (p0 / p) and the three-parameter fit's are g within 3 %, the extra
-    delay 0 (the fluid model is the tuner's linearisation), the TCP pole the fluid model's."""
+    delay 0 (the fluid model is the tuner's linearisation), the TCP pole the fluid model's; the
+    network the router measured is the plant's (40, 250, 0.3), also when the tuner was told
+    (50, 300, 0.2): the fits are relative to the measured one."""
     out = tmp_path / "cal.json"
-    assert main([*FLUID, "--set", f"aqm_plant.fluid_gain_scale={g}", "--out", str(out), "--json"]) == 0
+    assert main([*FLUID, "--set", f"aqm_plant.fluid_gain_scale={g}", *told, "--out", str(out), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc == json.loads(out.read_text())                    # stdout is the file
     cal = load_calibration(out)
@@ -34,7 +37,10 @@ def test_a_fluid_plant_of_known_gain_is_calibrated_within_3_percent(tmp_path, ca
     assert abs(cal.fit_delay.value) < 0.01 and cal.extra_delay.value < 0.01
     assert cal.noise_rms.value < 1e-6                              # a deterministic plant
     assert cal.model == "fluid" and cal.plant_parameters == {"fluid_gain_scale": g}
-    assert cal.network == (40.0, 250.0, 0.3, 100.0) and cal.frequency_response.periods == 3
+    assert cal.network == pytest.approx((40.0, 250.0, 0.3, 100.0), rel=1e-3) and cal.frequency_response.periods == 3
+    assert cal.told == ((50.0, 300.0, 0.2, 100.0) if told else (40.0, 250.0, 0.3, 100.0))
+    assert cal.version == 2 and cal.plant_network == (40.0, 250.0, 0.3)
+    assert cal.measured["keys"]["flows_seen"].startswith("N (") and cal.measured["keys"]["served"] == "published"
     assert (tmp_path / "cal.png").stat().st_size > 20_000         # the Bode figure beside it
 
 
@@ -42,10 +48,14 @@ def test_a_known_delay_and_gain_are_recovered(tmp_path):
     """The router applies p 5 samples (50 ms) late: the fit finds that as extra delay."""
     plan = plan_experiment({"N": 40.0, "C": 250.0, "Tp": 0.3, "q0": 100.0, "model": "fluid", "seed": 1,
                             "periods": 3}, ["aqm_plant.fluid_gain_scale=1.2"])
-    trace, excitation, t_ex = run_experiment(plan, delay_samples=5)
+    trace, excitation, t_ex, keys = run_experiment(plan, delay_samples=5)
     data = data_from_trace(trace, excitation, t_ex, discard=plan.discard, periods=plan.periods,
                            equilibrium=(plan.settle, plan.settle + plan.equilibrium))
-    cal = analyse(data, plan, software={"test": "1"})
+    measured = measure(trace, plan, keys)
+    # the router's measurement of the fluid plant: C and N exact, Tp = R - q/C within 1 ms
+    assert measured["C"].value == pytest.approx(250.0, rel=1e-6) and measured["N"].value == pytest.approx(40.0)
+    assert measured["Tp"].value == pytest.approx(0.3, abs=1e-3) and measured["Tp"].low <= 0.3 <= measured["Tp"].high
+    cal = analyse(data, plan, measured=measured, software={"test": "1"})
     assert cal.gain_factor.value == pytest.approx(1.2, rel=0.03)
     assert cal.fit_delay.value == pytest.approx(0.05, abs=0.005)
     assert cal.fit_delay.low < 0.05 < cal.fit_delay.high
@@ -72,7 +82,7 @@ def test_a_known_delay_and_gain_are_recovered(tmp_path):
     (["--periods", "10000"], "the experiment would last"),
     (["--model", "flows", "--set", "aqm_plant.fluid_gain_scale=2"],
      "fluid_gain_scale = 2.0 applies to the fluid model only: must be 1 with model = 'flows'"),
-    (["--set", "aqm_plant.N=45"], "the plant's N, C, Tp must be the network the tuner designs for"),
+    (["--config", "nope.yaml"], "config file 'nope.yaml' not found"),
     (["--set", "aqm_plant.nope=1"], "aqm_plant has no parameter 'nope'"),
     (["--show", "missing.json"], "calibration file 'missing.json' does not exist"),
     (["--from-record", "missing.npz"], "--from-record 'missing.npz' does not exist"),

@@ -9,13 +9,22 @@ raises :class:`aqm_common.params.ParameterError` naming the file, the field, the
 value and the allowed range.  The result is a frozen :class:`Calibration`; its
 :meth:`Calibration.design_values` are the three numbers the design takes
 (``gain_factor``, ``extra_delay``, ``noise_rms``: ``aqm design --gain-factor K
---extra-delay S --noise-rms Q``, the tuner's parameters of those names).
+--extra-delay S --noise-rms Q``, the tuner's parameters of those names), for the
+network the router measured (:attr:`Calibration.network`) or converted to another
+one (:meth:`Calibration.design_values` ``(network=...)``).
+
+Version 2 records two networks: the one the user told (``told``: the tuner designed the
+experiment's controller for it) and the one the router measured during the experiment
+(``measured``: :class:`aqm_tuner.estimator.NetworkEstimator` on what the router
+observes), which is the file's ``network``, the fluid model the fits are relative to.
+Version 1 files (one network, told and measured alike) are still read.
 
 Nothing here imports ``aqm_plant`` or ``rclpy``: the tuner node can read a file.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -30,13 +39,17 @@ from aqm_common.params import ParameterError, ParamSpec, validate
 from .identify import Estimate, FrequencyResponse, Multisine
 from .linear_model import DOMAIN, OperatingPoint, operating_point
 
-__all__ = ["FORMAT", "VERSION", "Calibration", "load_calibration", "calibration_from_dict", "make_calibration",
-           "RANGES", "DESIGN_KEYS"]
+__all__ = ["FORMAT", "VERSION", "READS", "NETWORK_CHOICES", "Calibration", "load_calibration",
+           "calibration_from_dict", "make_calibration", "RANGES", "DESIGN_KEYS"]
 
 #: the ``format`` of every calibration file
 FORMAT = "aqm-calibration"
-#: the schema version this code writes and reads
-VERSION = 1
+#: the schema version this code writes (and the versions it reads)
+VERSION = 2
+READS = (1, 2)
+#: which network a design from a calibration is for: the one the router measured (the
+#: file's ``network``) or the one the user told
+NETWORK_CHOICES = ("measured", "told")
 #: the values a calibration gives the design, by the design's parameter names
 DESIGN_KEYS = ("gain_factor", "extra_delay", "noise_rms")
 #: the two models fitted (:func:`aqm_tuner.identify.plant_response`), as the file names them
@@ -50,6 +63,7 @@ RANGES = {
     "extra_delay": (0.0, DOMAIN.latency_max, "s", "loop delay beyond the fluid model's R0 and the hold"),
     "fit_delay": (-DOMAIN.R0_max, DOMAIN.latency_max, "s", "fitted extra delay (may be negative)"),
     "noise_rms": (0.0, 1e6, "packets", "white-equivalent queue noise at the sample period"),
+    "step_rms": (0.0, 1e6, "packets", "rms of the queue noise's sample-to-sample steps"),
     "queue_rms": (0.0, 1e6, "packets", "rms of the queue's residual"),
     "sample_period": (1e-4, 10.0, "s", "sample period of the experiment"),
     "relative_rms": (0.0, 1.0, "", "excitation rms / equilibrium p"),
@@ -122,10 +136,15 @@ class _Reader:
             raise self.fail(f"{spec.name} has {out.size} entries: must have {n}, one per excited line")
         return out
 
-    def estimate(self, d: Mapping, key: str, path: str, range_key: str, **changes) -> Estimate:
+    def estimate(self, d: Mapping, key: str, path: str, range_key: str, spec: ParamSpec | None = None,
+                 **changes) -> Estimate:
+        """An :class:`Estimate` ({value, std, low, high}); its value's range is ``RANGES[range_key]``
+        or, given, ``spec``'s (a tuner parameter's)."""
         name = f"{path}.{key}"
         e = self.get(d, key, path, dict)
-        value = self.number(e, "value", name, _spec(f"{name}.value", range_key, **changes))
+        vspec = (dataclasses.replace(spec, name=f"{name}.value") if spec is not None
+                 else _spec(f"{name}.value", range_key, **changes))
+        value = self.number(e, "value", name, vspec)
         std = self.number(e, "std", name, ParamSpec(f"{name}.std", 0.0, "standard error", min=0.0,
                                                     max=1e12))
         lo = self.number(e, "low", name, ParamSpec(f"{name}.low", 0.0, "lower end of the interval",
@@ -150,8 +169,9 @@ class Calibration:
     Attributes
     ----------
     network : tuple
-        (N [flows], C [packets/s], Tp [s], q0 [packets]): the network measured, and
-        the fluid model it is compared with.
+        (N [flows], C [packets/s], Tp [s], q0 [packets]): the network the router measured
+        (N, C, Tp; q0 the set point the loop held), and the fluid model the fits are
+        relative to.
     operating_point : OperatingPoint
         That fluid model's equilibrium (R0, W0, p0, K).
     model : str
@@ -170,7 +190,11 @@ class Calibration:
     frequency_response : FrequencyResponse
         The measured lines (the variance is std^2).
     gain_factor, extra_delay, noise_rms : Estimate
-        The design's values (extra_delay at least 0) with their intervals.
+        The fit's values (extra_delay at least 0) and the queue noise as a white noise of that
+        rms [packets] at the sample period, with their intervals.
+    step_rms : Estimate
+        [packets] The rms of the queue noise's sample-to-sample steps, sqrt 2 noise_rms: the
+        ``noise_rms`` of the design's noise model (its jumps' rms; docs/tuning.md, section 6).
     fit_delay : Estimate
         The extra delay as fitted (may be negative: a plant faster than the fluid model).
     pole_fit : dict
@@ -191,6 +215,16 @@ class Calibration:
         Versions (str -> str).
     created : str
         When it was measured (ISO 8601).
+    told : tuple
+        (N, C, Tp, q0): the network the user told (the tuner designed the experiment's
+        controller for it); a version 1 file's ``network``.
+    measured : dict or None
+        How the router measured ``network``: ``N``, ``C``, ``Tp`` (:class:`Estimate`,
+        std the estimator's standard error, the interval at its z), ``window`` [s] (the
+        stretch it measured over), ``samples``, ``keys`` (observation key -> what it was
+        made of), ``settings`` (the estimator's time constants); None in a version 1 file.
+    plant_network : tuple or None
+        (N, C, Tp) the simulated plant ran (for comparison only: a real plant has none).
     source : str or None
         The file it was read from.
     """
@@ -217,21 +251,60 @@ class Calibration:
     software: dict
     created: str
     plant_parameters: dict = field(default_factory=dict)
+    told: tuple | None = None
+    measured: dict | None = None
+    plant_network: tuple | None = None
     source: str | None = None
+    version: int = VERSION
 
-    def design_values(self) -> dict[str, float]:
+    @property
+    def step_rms(self) -> Estimate:
+        r = math.sqrt(2.0)
+        n = self.noise_rms
+        return Estimate(r * n.value, r * n.std, r * n.low, r * n.high)
+
+    def design_network(self, which: str = "measured") -> tuple:
+        """(N, C, Tp, q0) of a design from this file: the network the router measured
+        (``measured``, the default: the fits are relative to it) or the one the user told."""
+        if which not in NETWORK_CHOICES:
+            raise ValueError(f"calibration network = {which!r} is not allowed: must be one of "
+                             + ", ".join(repr(c) for c in NETWORK_CHOICES))
+        return tuple(self.network) if which == "measured" else tuple(self.told or self.network)
+
+    def design_values(self, network=None) -> dict[str, float]:
         """``{"gain_factor", "extra_delay", "noise_rms"}``: what the design takes from this file
-        (``design(..., **cal.design_values())``, the tuner parameters of those names)."""
-        return {"gain_factor": self.gain_factor.value, "extra_delay": self.extra_delay.value,
-                "noise_rms": self.noise_rms.value}
+        (``design(..., **cal.design_values())``, the tuner parameters of those names).
+        ``noise_rms`` is the design's: the rms of the queue noise's steps (:attr:`step_rms`; a
+        version 1 file's ``design.noise_rms`` is the white-equivalent level, 1/sqrt 2 of it).
+
+        For :attr:`network` (``network=None``) the fit's values.  For another network
+        (N, C, Tp, q0) the same plant described against that network's fluid model: its gain
+        K_real = gain_factor K the same, so gain_factor K / K_network, and its loop delay the
+        same, so the extra delay R0 + fitted extra delay - R0_network (at least 0).  A
+        network is more than a gain and a delay (docs/tuning.md, section 1): the conversion
+        keeps the static gain and the delay, not the plant's poles.
+        """
+        out = {"gain_factor": self.gain_factor.value, "extra_delay": self.extra_delay.value,
+               "noise_rms": self.step_rms.value}
+        if network is None or np.allclose(tuple(network), tuple(self.network), rtol=1e-12, atol=0.0):
+            return out
+        try:
+            op = operating_point(*network)
+        except ValueError as exc:
+            raise ValueError(f"the calibration's plant described on N, C, Tp, q0 = "
+                             f"{tuple(float(x) for x in network)}: {exc}") from None
+        ref = self.operating_point
+        out["gain_factor"] = self.gain_factor.value * ref.K / op.K
+        out["extra_delay"] = max(ref.R0 + self.fit_delay.value - op.R0, 0.0)
+        return out
 
     def to_dict(self) -> dict:
         """The file's JSON object (:func:`calibration_from_dict` reads it back to an equal object)."""
         frf = self.frequency_response
         N, C, Tp, q0 = self.network
         op = self.operating_point
-        return {
-            "format": FORMAT, "version": VERSION, "created": self.created, "software": dict(self.software),
+        out = {
+            "format": FORMAT, "version": self.version, "created": self.created, "software": dict(self.software),
             "network": {"N": N, "C": C, "Tp": Tp, "q0": q0},
             "fluid": {"R0": op.R0, "W0": op.W0, "p0": op.p0, "K": op.K},
             "plant": {"model": self.model, "seed": self.seed, "parameters": dict(self.plant_parameters)},
@@ -253,16 +326,33 @@ class Calibration:
             "noise": {"noise_rms": self.noise_rms.to_dict(), "queue_rms": self.queue_rms},
             "design": self.design_values(),
         }
+        if self.version == 1:      # version 1's design value of the noise: the white-equivalent level
+            out["design"]["noise_rms"] = self.noise_rms.value
+        else:
+            out["noise"]["step_rms"] = self.step_rms.to_dict()
+            out["told"] = dict(zip(("N", "C", "Tp", "q0"), self.told))
+            m = self.measured
+            out["measured"] = {**{k: m[k].to_dict() for k in ("N", "C", "Tp")},
+                               "window": list(m["window"]), "samples": m["samples"],
+                               "keys": dict(m["keys"]), "settings": dict(m["settings"])}
+            out["plant"]["network"] = (None if self.plant_network is None
+                                       else dict(zip(("N", "C", "Tp"), self.plant_network)))
+        return out
 
 
 def make_calibration(*, network, model: str, seed: int, frf: FrequencyResponse, fit, pole_fit,
                      noise, excitation: Multisine, relative_rms: float, sample_period: float, hold: float,
                      equilibrium_p, equilibrium_q: float, controller: Mapping, experiment: Mapping,
                      software: Mapping[str, str], created: str,
-                     plant_parameters: Mapping | None = None) -> Calibration:
+                     plant_parameters: Mapping | None = None, told=None, measured: Mapping | None = None,
+                     plant_network=None) -> Calibration:
     """The :class:`Calibration` of a measurement, built as its file is written and checked as it is read.
 
-    ``fit``, ``pole_fit``: :class:`aqm_tuner.identify.ModelFit` of the two-parameter
+    ``network``: (N, C, Tp, q0), the network the router measured (``measured``: ``N``,
+    ``C``, ``Tp`` as :class:`aqm_tuner.identify.Estimate`, ``window``, ``samples``,
+    ``keys``, ``settings``; :attr:`Calibration.measured`), which the fits are relative
+    to; ``told``: the network the user told (default ``network``); ``plant_network``:
+    (N, C, Tp) of a simulated plant.  ``fit``, ``pole_fit``: :class:`aqm_tuner.identify.ModelFit` of the two-parameter
     (gain_factor, extra_delay) and the three-parameter model; ``noise``:
     :class:`aqm_tuner.identify.QueueNoise`; ``equilibrium_p`` = (mean p, its standard
     error, its dof) of the unexcited stretch, ``equilibrium_q`` its mean queue;
@@ -280,6 +370,7 @@ def make_calibration(*, network, model: str, seed: int, frf: FrequencyResponse, 
     tq = t_quantile(0.5 + LEVEL / 2, p_dof)
     n_std = (noise.noise_rms_high - noise.noise_rms) / t_quantile(0.5 + LEVEL / 2, frf.periods - 1)
     est = (lambda e: e.to_dict())
+    r2 = math.sqrt(2.0)
     doc = {
         "format": FORMAT, "version": VERSION, "created": created, "software": dict(software),
         "network": dict(zip(("N", "C", "Tp", "q0"), (float(x) for x in network))),
@@ -301,10 +392,23 @@ def make_calibration(*, network, model: str, seed: int, frf: FrequencyResponse, 
                                         "high": k_eq + tq * k_std}},
         "noise": {"noise_rms": {"value": noise.noise_rms, "std": n_std, "low": noise.noise_rms_low,
                                 "high": noise.noise_rms_high},
+                  "step_rms": {"value": r2 * noise.noise_rms, "std": r2 * n_std, "low": r2 * noise.noise_rms_low,
+                               "high": r2 * noise.noise_rms_high},
                   "queue_rms": noise.queue_rms},
         "design": {"gain_factor": fit.value("gain_factor"),
-                   "extra_delay": max(fit.value("extra_delay"), 0.0), "noise_rms": noise.noise_rms},
+                   "extra_delay": max(fit.value("extra_delay"), 0.0), "noise_rms": r2 * noise.noise_rms},
     }
+    if measured is None:         # no measured network: a version 1 file (one network, told and measured)
+        doc["version"] = 1
+        del doc["noise"]["step_rms"]
+        doc["design"]["noise_rms"] = noise.noise_rms
+    else:
+        doc["told"] = dict(zip(("N", "C", "Tp", "q0"), (float(x) for x in (told if told is not None else network))))
+        doc["measured"] = {**{k: est(measured[k]) for k in ("N", "C", "Tp")}, "window": list(measured["window"]),
+                           "samples": int(measured["samples"]), "keys": dict(measured["keys"]),
+                           "settings": dict(measured["settings"])}
+        doc["plant"]["network"] = (None if plant_network is None else
+                                   dict(zip(("N", "C", "Tp"), (float(x) for x in plant_network))))
     return calibration_from_dict(from_json(_dumps(to_jsonable(doc))), source="<measured now>")
 
 
@@ -344,9 +448,9 @@ def calibration_from_dict(doc: Any, source: str = "<dict>") -> Calibration:
     if fmt != FORMAT:
         raise rd.fail(f"format = {fmt!r} is not allowed: must be {FORMAT!r}")
     version = rd.get(doc, "version", "", int)
-    if version != VERSION:
+    if version not in READS:
         raise rd.fail(f"version = {version!r} is not supported: this version of the project reads "
-                      f"version {VERSION} (measure again with `aqm calibrate`)")
+                      f"versions {', '.join(map(str, READS))} (measure again with `aqm calibrate`)")
     created = rd.get(doc, "created", "", str)
     software = rd.get(doc, "software", "", dict)
     for k, v in software.items():
@@ -454,6 +558,14 @@ def calibration_from_dict(doc: Any, source: str = "<dict>") -> Calibration:
                    "gain_factor": rd.estimate(eq, "gain_factor", "equilibrium", "gain_factor")}
     noise = rd.get(doc, "noise", "", dict)
     noise_rms = rd.estimate(noise, "noise_rms", "noise", "noise_rms")
+    design_noise = noise_rms
+    if version >= 2:             # the steps' rms, the design's noise level: sqrt 2 noise_rms
+        design_noise = rd.estimate(noise, "step_rms", "noise", "step_rms")
+        for k in ("value", "std", "low", "high"):
+            want = math.sqrt(2.0) * getattr(noise_rms, k if k != "value" else "value")
+            if not math.isclose(getattr(design_noise, k), want, rel_tol=1e-9, abs_tol=1e-12):
+                raise rd.fail(f"noise.step_rms.{k} = {getattr(design_noise, k)!r} must be sqrt(2) "
+                              f"noise.noise_rms.{k} = {want!r}")
     queue_rms = rd.number(noise, "queue_rms", "noise", _spec("noise.queue_rms", "queue_rms"))
     # the design's values: the fit's, the delay at least 0
     design = rd.get(doc, "design", "", dict)
@@ -462,14 +574,70 @@ def calibration_from_dict(doc: Any, source: str = "<dict>") -> Calibration:
         values[k] = rd.number(design, k, "design", _spec(f"design.{k}", k))
     extra_delay = Estimate(max(fit_delay.value, 0.0), fit_delay.std, max(fit_delay.low, 0.0),
                            max(fit_delay.high, 0.0))
-    for k, est in (("gain_factor", gain), ("extra_delay", extra_delay), ("noise_rms", noise_rms)):
+    for k, est in (("gain_factor", gain), ("extra_delay", extra_delay), ("noise_rms", design_noise)):
         if not math.isclose(values[k], est.value, rel_tol=1e-12, abs_tol=1e-15):
             where = {"gain_factor": "fit.gain_factor", "extra_delay": "max(fit.extra_delay, 0)",
-                     "noise_rms": "noise.noise_rms"}[k]
+                     "noise_rms": "noise.step_rms" if version >= 2 else "noise.noise_rms"}[k]
             raise rd.fail(f"design.{k} = {values[k]!r} must equal {where}.value = {est.value!r}")
+    told, measured, plant_network = tuple(network), None, None
+    if version >= 2:
+        told, measured, plant_network = _networks(rd, doc, plant, specs, tuple(network))
     return Calibration(tuple(network), op, model, seed, T, hold, excitation, rel, frf, gain, extra_delay,
                        noise_rms, fit_delay, pole_fit, fit_stats, equilibrium, queue_rms, dict(ctl), exp,
-                       dict(software), created, dict(params), source if not source.startswith("<") else None)
+                       dict(software), created, dict(params), told, measured, plant_network,
+                       source if not source.startswith("<") else None, version)
+
+
+def _networks(rd: _Reader, doc: Mapping, plant: Mapping, specs: Mapping, network: tuple):
+    """Version 2's ``told``, ``measured`` and ``plant.network``, checked; ``network`` (the fits'
+    reference) must be the measured N, C, Tp and the told q0."""
+    told_d = rd.get(doc, "told", "", dict)
+    told = []
+    for k in ("N", "C", "Tp", "q0"):
+        v = rd.get(told_d, k, "told")
+        try:
+            told.append(float(validate(specs[k], v if v is not None else math.nan)))
+        except ParameterError as exc:
+            raise rd.fail(f"told.{exc}") from None
+    m = rd.get(doc, "measured", "", dict)
+    measured = {}
+    for k, want in zip(("N", "C", "Tp"), network):
+        spec = specs[k]
+        e = rd.estimate(m, k, "measured", "measured", spec=spec)
+        if not math.isclose(e.value, want, rel_tol=1e-12, abs_tol=1e-15):
+            raise rd.fail(f"network.{k} = {want!r} must equal measured.{k}.value = {e.value!r} (the fits "
+                          "are relative to the network the router measured)")
+        measured[k] = e
+    if not math.isclose(network[3], told[3], rel_tol=1e-12):
+        raise rd.fail(f"network.q0 = {network[3]!r} must equal told.q0 = {told[3]!r} (the set point the "
+                      "loop held)")
+    window = rd.get(m, "window", "measured", list)
+    if len(window) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                   and math.isfinite(x) for x in window) or not window[0] < window[1]:
+        raise rd.fail(f"measured.window = {_short(window)} must be [start, end] [s] with start < end")
+    measured["window"] = (float(window[0]), float(window[1]))
+    measured["samples"] = rd.integer(m, "samples", "measured", 1, 10 ** 12, "observations the estimate took")
+    for key in ("keys", "settings"):
+        d = rd.get(m, key, "measured", dict)
+        for k, v in d.items():
+            ok = isinstance(v, str) if key == "keys" else (isinstance(v, (int, float, str))
+                                                            and not isinstance(v, bool))
+            if not ok:
+                raise rd.fail(f"measured.{key}.{k} = {_short(v)} has the wrong type: must be "
+                              + ("a string" if key == "keys" else "a number or a string"))
+        measured[key] = dict(d)
+    pn = plant.get("network") if isinstance(plant, Mapping) else None
+    plant_network = None
+    if pn is not None:
+        vals = []
+        for k in ("N", "C", "Tp"):
+            v = rd.get(pn, k, "plant.network")
+            try:
+                vals.append(float(validate(specs[k], v if v is not None else math.nan)))
+            except ParameterError as exc:
+                raise rd.fail(f"plant.network.{exc}") from None
+        plant_network = tuple(vals)
+    return tuple(told), measured, plant_network
 
 
 def _fit_stats(rd: _Reader, d: Mapping, path: str, dof: int) -> dict:
