@@ -13,7 +13,9 @@ controllers are ``aqm compare``'s entries (``--entries``: their design cells, as
 builds them) and ``profile``: the ``packet`` profile's design (aqm_tuner.profiles) for
 ``--profile-network`` (default the case's tuner network) with the given calibration and noise
 level, and the profile's anti-windup (``--anti-windup`` overrides it).  ``--hold`` sets the
-robustness scenario's ``robust_resample_period`` [s].  Finished runs are cached in
+robustness scenario's ``robust_resample_period`` [s], ``--plant KEY=VALUE`` (repeatable) any other
+plant value of the runs (e.g. ``robust_Tp_slew=0.1``, ``packet_rto=linux``,
+``scenario=constant``).  Finished runs are cached in
 ``results/eval/cache`` (keyed by the run's values).
 """
 
@@ -38,10 +40,11 @@ def case_values(case: str):
 
 def entry_values(case: str, entry: str) -> dict:
     from aqm_bringup.compare import design_cell
+    from aqm_bringup.compare_designs import design_options
     from aqm_common.interfaces import CONTROLLER_NODE, PLANT_NODE, TUNER_NODE
     v = case_values(case)
     return design_cell({"entry": entry, "tuner": v[TUNER_NODE], "controller": v[CONTROLLER_NODE],
-                        "plant": v[PLANT_NODE], "options": {}})["values"]
+                        "plant": v[PLANT_NODE], "options": design_options(case, entry, {})})["values"]
 
 
 def profile_values(args, tuner: dict):
@@ -82,14 +85,16 @@ def metrics(trace, q0: float, transient: float) -> dict:
     return out
 
 
-def run(case: str, ctl: dict, seed: int, model: str, hold, transient: float) -> dict:
+def run(case: str, ctl: dict, seed: int, model: str, hold, transient: float, extra=None) -> dict:
     from aqm_bringup.loop_cells import plant_loop
     from aqm_bringup.stack_config import load_stack_config
     from aqm_common.interfaces import CONTROLLER_NODE, PLANT_NODE, TUNER_NODE
+    from aqm_bringup.compare import CASES
     v = case_values(case)
-    plant = {**v[PLANT_NODE], "model": model, "seed": int(seed)}
+    plant = {**v[PLANT_NODE], **CASES[case].plant, "model": model, "seed": int(seed)}
     if hold is not None and plant["scenario"] == "paper_robustness":
         plant["robust_resample_period"] = float(hold)
+    plant.update(extra or {})
     controller = {**v[CONTROLLER_NODE], **ctl}
     key = hashlib.sha1(json.dumps([case, plant, controller, transient], sort_keys=True,
                                   default=str).encode()).hexdigest()[:16]
@@ -114,7 +119,7 @@ def triple(text: str):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--case", default="example", choices=("example", "robustness"))
+    p.add_argument("--case", default="example", choices=("example", "robustness", "robustness_slow"))
     p.add_argument("--model", default="packet")
     p.add_argument("--seeds", default="1,2,3")
     p.add_argument("--hold", type=float, default=None, help="robust_resample_period [s]")
@@ -126,30 +131,36 @@ def main(argv=None) -> int:
     p.add_argument("--noise-rms", dest="noise_rms", type=float, default=None)
     p.add_argument("--noise-weight", dest="noise_weight", type=float, default=None)
     p.add_argument("--anti-windup", dest="anti_windup", default=None)
+    p.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
+                   help="a plant value of the runs (repeatable)")
+    p.add_argument("--no-profile", action="store_true", help="only the entries")
     args = p.parse_args(argv)
+    from aqm_common.params import parse_value_text
+    extra = {k: parse_value_text(v) for k, _, v in (a.partition("=") for a in args.plant)}
     from aqm_common.interfaces import TUNER_NODE
 
     seeds = [int(s) for s in args.seeds.split(",")]
     controllers = {}
-    ctl, result = profile_values(args, case_values(args.case)[TUNER_NODE])
-    fl = result["fluid"] or result
-    print(f"profile: Kp = {ctl['kp']:.6g}, Ki = {ctl['ki']:.6g}, Kd = {ctl['kd']:.6g}, Tf = "
-          f"{ctl['derivative_filter_tc']:.4g} s, anti_windup = {ctl['anti_windup']}; Psi "
-          f"{result['psi']:.5g}, cost {result['cost']:.5g}, abscissa "
-          f"{result['spectral_abscissa']:.4g} 1/s; fluid model: Psi {fl['psi']:.5g}, abscissa "
-          f"{fl['spectral_abscissa']:.4g} 1/s", flush=True)
-    controllers["profile"] = ctl
+    if not args.no_profile:
+        ctl, result = profile_values(args, case_values(args.case)[TUNER_NODE])
+        fl = result["fluid"] or result
+        print(f"profile: Kp = {ctl['kp']:.6g}, Ki = {ctl['ki']:.6g}, Kd = {ctl['kd']:.6g}, Tf = "
+              f"{ctl['derivative_filter_tc']:.4g} s, anti_windup = {ctl['anti_windup']}; Psi "
+              f"{result['psi']:.5g}, cost {result['cost']:.5g}, abscissa "
+              f"{result['spectral_abscissa']:.4g} 1/s; fluid model: Psi {fl['psi']:.5g}, abscissa "
+              f"{fl['spectral_abscissa']:.4g} 1/s", flush=True)
+        controllers["profile"] = ctl
     for e in [e for e in args.entries.split(",") if e]:
         controllers[e] = entry_values(args.case, e)
     keys = ("q_p5", "q_p50", "q_p95", "ise_after", "p_zero", "p_mean", "utilisation", "drops",
             "timeouts")
-    print(f"case {args.case}, model {args.model}, seeds {args.seeds}, hold {args.hold}, "
+    print(f"case {args.case}, model {args.model}, seeds {args.seeds}, hold {args.hold}, plant {extra}, "
           f"after t >= {args.transient:g} s (means over the seeds)")
     print("| controller | " + " | ".join(keys) + " | p95 - p5 |")
     print("|---|" + "---|" * (len(keys) + 1))
     for name, c in controllers.items():
         t0 = time.perf_counter()
-        ms = [run(args.case, c, s, args.model, args.hold, args.transient) for s in seeds]
+        ms = [run(args.case, c, s, args.model, args.hold, args.transient, extra) for s in seeds]
         agg = {k: float(np.mean([m[k] for m in ms])) for k in keys if k in ms[0]}
         print(f"| {name} | " + " | ".join(f"{agg[k]:.4g}" if k in agg else "-" for k in keys)
               + f" | {agg['q_p95'] - agg['q_p5']:.4g} |", flush=True)

@@ -2,6 +2,9 @@
 the derivative filter chosen by the design; the filter it chose is pushed; refusals name the value
 and the range (the refused start-ups are in test_tuner_node.py)."""
 
+import json
+from pathlib import Path
+
 import pytest
 
 from rosutil import Probe, start_node, wait_until
@@ -20,6 +23,7 @@ from aqm_tuner.push import design_from_result  # noqa: E402
 START = 60.0
 PUSHED = ["kp", "ki", "kd", "p_ff", "q_ref", "derivative_filter_tc"]
 DEFAULTS = {s.name: s.default for s in TUNER_PARAMS}
+EXAMPLE_CALIBRATION = Path(__file__).resolve().parents[1] / "config" / "calibration" / "packet_example.json"
 PROFILE = {"gain_factor": 1.34, "noise_rms": 8.2, "derivative_filter_min": 0.01,
            "derivative_filter_max": 1.0, "Tp": 0.7}
 
@@ -55,6 +59,22 @@ def test_the_filter_chosen_is_pushed_and_bad_values_are_refused(ros_env, tmp_pat
                 assert not res[0].successful and text in res[0].reason, (bad, res[0].reason)
             assert probe.get_parameters("/aqm_tuner", list(PROFILE)) == PROFILE
             assert probe.get_parameters("/aqm_pid_controller", PUSHED) == want
+            # a calibration file: a bad one is refused naming its field; a good one designs for the
+            # network the router measured, with the gain, delay and noise it measured (issue 16)
+            bad = tmp_path / "bad.json"
+            doc = json.loads(EXAMPLE_CALIBRATION.read_text())
+            doc["fit"]["gain_factor"]["value"] = 500.0
+            bad.write_text(json.dumps(doc))
+            res = probe.set_parameters("/aqm_tuner", {"calibration_file": str(bad)}, atomically=True)
+            assert not res[0].successful and "fit.gain_factor.value = 500.0 is out of range: must be in " \
+                "[0.01, 100]" in res[0].reason and "calibration_file = " in res[0].reason, res[0].reason
+            cal = {"calibration_file": str(EXAMPLE_CALIBRATION)}
+            lib_cal = design(**design_inputs({**values, **cal})).to_dict()
+            want_cal = controller_values(lib_cal, values)
+            assert lib_cal["operating_point"]["N"] == pytest.approx(40.0)
+            assert probe.set_parameters("/aqm_tuner", cal, atomically=True)[0].successful
+            assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want_cal,
+                              START), tuner.output()
         finally:
             ctl.stop()
             rc = tuner.stop()

@@ -8,6 +8,9 @@ package_name = 'aqm_bringup'
 _here = os.path.dirname(os.path.abspath(__file__))
 config_files = sorted(os.path.relpath(f, _here)
                       for f in glob.glob(os.path.join(_here, '..', '..', 'config', '*.yaml')))
+# the calibrations of aqm calibrate that aqm compare's packet profile is designed from
+calibration_files = sorted(os.path.relpath(f, _here) for f in
+                           glob.glob(os.path.join(_here, '..', '..', 'config', 'calibration', '*.json')))
 
 setup(
     name=package_name,
@@ -17,6 +20,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', config_files),
+        ('share/' + package_name + '/config/calibration', calibration_files),
     ],
     install_requires=['setuptools'],
     zip_safe=True,

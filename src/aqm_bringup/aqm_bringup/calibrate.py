@@ -605,8 +605,9 @@ def _summary(c) -> str:
         f"{pf['chi2']:.4g} / {pf['dof']}",
         f"   from the equilibrium: p = {eq['p_mean']:.4g} holds q = {eq['q_mean']:.4g} packets: gain factor "
         f"p0 / p = {est(eq['gain_factor'])} (the fit's / this: {c.gain_factor.value / eq['gain_factor'].value:.3f})",
-        f"   queue noise: noise_rms {est(c.noise_rms, ' packets', 1.0, '.3g')} (white-equivalent at the "
-        f"{c.sample_period:g} s samples), the residual's rms {c.queue_rms:.3g} packets",
+        f"   queue noise: its {c.sample_period:g} s steps {est(c.step_rms, ' packets rms', 1.0, '.3g')} (the "
+        f"design's noise_rms), a white noise of {c.noise_rms.value:.3g} packets rms; the residual's rms "
+        f"{c.queue_rms:.3g} packets",
         "   design values: " + ", ".join(f"--{k.replace('_', '-')} {v:.4g}" for k, v in c.design_values().items()),
     ]
     clamped = c.experiment.get("clamped_samples", 0)

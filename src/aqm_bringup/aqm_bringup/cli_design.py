@@ -7,8 +7,13 @@ the plant's calibration (``--gain-factor --extra-delay``) and the weights
 and ``evaluate`` the noise the cost prices (``--noise-rms --noise-weight``),
 ``design`` the range it chooses the derivative filter in
 (``--derivative-filter-range LOW:HIGH``) and a named design (``--profile``:
-:mod:`aqm_tuner.profiles`; the flags given win over it).  ``--json`` prints one
-JSON object on stdout instead of the table.  A bad value is refused with its
+:mod:`aqm_tuner.profiles`); ``design`` and ``evaluate`` a calibration file
+(``--calibration FILE``, written by ``aqm calibrate``: the network the router
+measured, the gain factor, the extra delay and the noise measured; with
+``--calibration-network told`` the network the tuner was told instead, the gain
+and the delay described against it).  The values are resolved in layers: the
+defaults, then the profile's, then the calibration's, then the flags given.
+``--json`` prints one JSON object on stdout instead of the table.  A bad value is refused with its
 name, the value and the allowed range (exit status 2); a network no PID can
 stabilise exits with status 1 and the reason.
 
@@ -27,6 +32,7 @@ from dataclasses import replace
 
 from aqm_common.params import ParameterError, ParamSpec, validate
 
+from aqm_tuner.calibration import NETWORK_CHOICES
 from aqm_tuner.params import TUNER_PARAMS
 from aqm_tuner.profiles import PROFILES, profile as named_profile
 from aqm_common.text import fmt, key_value_table
@@ -133,13 +139,15 @@ def _coeffs(spec: ParamSpec):
 def _add_common(p: argparse.ArgumentParser, verb: str) -> None:
     g = p.add_argument_group("network (the linearisation point)")
     for spec in NETWORK:
+        # default None: resolve_values fills in the calibration's network, else the default
         if verb == "design":
-            g.add_argument(f"--{spec.name}", type=_network_value(spec), default=spec.default,
-                           help=f"{spec.describe()} (default {spec.default:g}); "
+            g.add_argument(f"--{spec.name}", type=_network_value(spec), default=None,
+                           help=f"{spec.describe()} (default {spec.default:g}, or the calibration's); "
                                 f"LOW:HIGH designs one PID for every vertex of the box")
         else:
-            g.add_argument(f"--{spec.name}", type=_typed(spec), default=spec.default,
-                           help=f"{spec.describe()} (default {spec.default:g})")
+            g.add_argument(f"--{spec.name}", type=_typed(spec), default=None,
+                           help=f"{spec.describe()} (default {spec.default:g}"
+                                + (", or the calibration's)" if verb == "evaluate" else ")"))
     p.add_argument("--coefficients", choices=("derived", "paper"), default="derived",
                    help="s^2 coefficient of D(s): 'derived' W0 R0^2 (the linearisation, default) "
                         "or 'paper' W0 R0 (the paper's numerical example)")
@@ -153,6 +161,13 @@ def _add_common(p: argparse.ArgumentParser, verb: str) -> None:
                        default=None, metavar=metavar,
                        help=f"{spec.describe()} (default {spec.default:g})")
     if verb in ("design", "evaluate"):
+        g.add_argument("--calibration", metavar="FILE.json", default=None,
+                       help="a calibration file of `aqm calibrate`: the design is made for the network "
+                            "the router measured, with the gain factor, extra delay and noise measured "
+                            "(docs/tuning.md, section 16.7); flags given win")
+        g.add_argument("--calibration-network", choices=NETWORK_CHOICES, default="measured",
+                       help="with --calibration: design for the network the router measured (default) or "
+                            "the one the tuner was told (the gain and delay described against it)")
         g = p.add_argument_group("noise the cost prices (default: none, the paper's cost)")
         for spec, metavar in zip(NOISE, ("Q", "W")):
             g.add_argument("--" + spec.name.replace("_", "-"), dest=spec.name, type=_typed(spec),
@@ -222,18 +237,35 @@ def add_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
 
 
 def resolve_values(args) -> dict:
-    """The loop, calibration, noise and filter-range values of a verb (tuner parameter
-    names): the CLI's defaults (the continuous PID on the fluid plant, the paper's cost),
-    then the profile's (``--profile``), then the flags given.  The result is also set on
-    ``args`` (so ``args.sample_period`` ... are the values in force)."""
-    vals = {s.name: s.default for s in LOOP + CALIBRATION + NOISE}
+    """The network, loop, calibration, noise and filter-range values of a verb (tuner parameter
+    names), in layers: the CLI's defaults (the paper's network, the continuous PID on the
+    fluid plant, the paper's cost), then the profile's (``--profile``), then the calibration
+    file's (``--calibration``: the network it measured, or the told one with
+    ``--calibration-network told``; its sample period; its gain factor, extra delay and noise,
+    described against the network designed for), then the flags given.  The result is also set
+    on ``args`` (so ``args.N``, ``args.sample_period`` ... are the values in force)."""
+    net_names = tuple(s.name for s in NETWORK)
+    vals = {s.name: s.default for s in NETWORK + LOOP + CALIBRATION + NOISE}
     vals.update(derivative_filter_min=0.0, derivative_filter_max=0.0)
     name = getattr(args, "profile", None)
     if name:
         vals.update({k: v for k, v in named_profile(name).tuner.items() if k in _RESOLVED})
-    for k in vals:
+    cal = _calibration(args)
+    if cal is not None:
+        vals.update(zip(net_names, cal.design_network(args.calibration_network)))
+        vals["sample_period"] = cal.sample_period
+    for k in net_names:
         given = getattr(args, k, None)
         if given is not None:
+            vals[k] = given
+    if cal is not None:
+        if any(isinstance(vals[k], tuple) for k in net_names):
+            raise ValueError("--calibration with a box of networks is not supported: the calibration "
+                             "describes one plant; give one network")
+        vals.update(cal.design_values(tuple(vals[k] for k in net_names)))
+    for k in vals:
+        given = getattr(args, k, None)
+        if given is not None and k not in net_names:
             vals[k] = given
     rng = getattr(args, "derivative_filter_range", None)
     if rng is not None:
@@ -241,6 +273,18 @@ def resolve_values(args) -> dict:
     for k, v in vals.items():
         setattr(args, k, v)
     return vals
+
+
+def _calibration(args):
+    """The calibration file of ``--calibration`` (checked; ValueError naming a bad field), or None."""
+    path = getattr(args, "calibration", None)
+    if path is None:
+        return None
+    from aqm_tuner.calibration import load_calibration
+
+    cal = load_calibration(path)
+    args.calibration_loaded = cal
+    return cal
 
 
 def _plant(args):
@@ -289,15 +333,20 @@ def _header(args) -> str:
         loop += " (" + ", ".join(extra) + ")"
     plant = "fluid plant"
     if args.gain_factor != 1.0 or args.extra_delay != 0.0:
-        plant = (f"calibrated plant (gain factor {args.gain_factor:g}, extra delay "
-                 f"{args.extra_delay:g} s)")
+        plant = (f"calibrated plant (gain factor {args.gain_factor:.4g}, extra delay "
+                 f"{args.extra_delay:.4g} s)")
+    cal = getattr(args, "calibration_loaded", None)
+    if cal is not None:
+        plant += (f" from {args.calibration} ({cal.model} plant; the network "
+                  + ("the router measured" if args.calibration_network == "measured" else "the tuner was told")
+                  + ")")
     cost = ""
     if getattr(args, "noise_rms", 0.0):
         cost = (f"; cost Psi + noise term (noise {args.noise_rms:g} packets rms, weight "
                 f"{args.noise_weight:g})")
     name = getattr(args, "profile", None)
     return ((f"profile {name}: " if name else "")
-            + f"N = {args.N:g} flows, C = {args.C:g} packets/s, Tp = {args.Tp:g} s, "
+            + f"N = {args.N:.6g} flows, C = {args.C:.6g} packets/s, Tp = {args.Tp:.6g} s, "
             f"q0 = {args.q0:g} packets; {args.coefficients} coefficients; {plant}; {loop}{cost}")
 
 
@@ -320,6 +369,7 @@ def _run_design(args) -> int:
                              "give one network (or --decay 0)")
         beyond = [k for k in ("gain_factor", "extra_delay", "noise_rms", "derivative_filter_max")
                   if vals[k] != _TUNER[k].default] + (["profile"] if args.profile else [])
+        beyond += ["calibration"] if getattr(args, "calibration", None) else []
         if beyond:
             raise ValueError("a box of networks (the robust design) is on the fluid plant with a "
                              "fixed filter and the paper's cost: " + ", ".join(
@@ -337,6 +387,7 @@ def _run_design(args) -> int:
     d = res.to_dict()
     if args.profile:
         d["profile"] = named_profile(args.profile).to_dict()
+    _add_calibration_file(args, d)
     rows = design_rows(d) + [("time", f"{d['seconds']:.3f} s")]
     if args.profile and d["profile"]["controller"]:
         rows.append(("controller", ", ".join(f"{k} = {v}" for k, v in
@@ -346,6 +397,17 @@ def _run_design(args) -> int:
              else "certified optimum of the mixed sensitivity plus the noise term")
     _print(args, d, rows, title)
     return 0
+
+
+def _add_calibration_file(args, d: dict) -> None:
+    """The calibration file a design or evaluation used, in its JSON (``calibration_file``)."""
+    cal = getattr(args, "calibration_loaded", None)
+    if cal is None:
+        return
+    d["calibration_file"] = {
+        "path": str(args.calibration), "model": cal.model, "network": args.calibration_network,
+        "measured": list(cal.network), "told": list(cal.told),
+        "values": {k: getattr(args, k) for k in ("gain_factor", "extra_delay", "noise_rms")}}
 
 
 def _run_robust(args) -> int:
@@ -382,6 +444,7 @@ def _run_evaluate(args) -> int:
     resolve_values(args)
     d = evaluate(args.r0, args.r1, args.r2, plant=_plant(args), **_weights(args), **_noise(args),
                  decay=_decay(args)).to_dict()
+    _add_calibration_file(args, d)
     m = d["margins"]
     rows = [
         ("point", f"r0 = {args.r0:g}   r1 = {args.r1:g}   r2 = {args.r2:g}"),

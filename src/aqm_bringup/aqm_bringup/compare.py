@@ -42,10 +42,11 @@ from aqm_common.params import ParameterError, did_you_mean, validate
 
 from .compare_defs import (CASES, COLUMNS, ENTRIES, RENAMED_ENTRIES, Case, CompareResult, Entry, Row, Stat,
                            network_box, real_network)
-from .compare_designs import DECAY_SIGMA, DesignContext, boundary_gains, design_cell, linear_analysis
+from .compare_designs import (DECAY_SIGMA, DesignContext, boundary_gains, design_cell, design_options,
+                              linear_analysis)
 
 __all__ = ["Case", "Entry", "CASES", "ENTRIES", "COLUMNS", "plant_models", "available_entries",
-           "design_cell", "CompareResult", "Row", "Stat", "compare", "add_arguments", "run", "network_box",
+           "design_cell", "design_options", "CompareResult", "Row", "Stat", "compare", "add_arguments", "run", "network_box",
            "real_network", "boundary_gains", "linear_analysis", "DesignContext", "DECAY_SIGMA",
            "RENAMED_ENTRIES"]
 
@@ -156,7 +157,7 @@ def compare(cases: Sequence[str], entries: Sequence[str], plants: Sequence[str],
                 if not ENTRIES[e].applies(c):
                     continue
                 dspecs.append({"entry": e, "tuner": v[TUNER_NODE], "controller": v[CONTROLLER_NODE],
-                               "plant": v[PLANT_NODE], "options": options if e == "decay" else {}})
+                               "plant": v[PLANT_NODE], "options": design_options(c, e, options)})
                 dkeys.append((c, e))
         douts = run_cells(DESIGN_CELL, dspecs, executor=executor, cache=cache, fresh=fresh,
                           labels=[f"design {c} / {e}" for c, e in dkeys], progress=progress)

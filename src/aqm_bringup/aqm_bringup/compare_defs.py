@@ -20,10 +20,10 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from aqm_common.text import fmt
-from aqm_plant.scenarios import HOLD_DEFAULT, HOLD_PACKET
+from aqm_plant.scenarios import HOLD_DEFAULT, HOLD_PACKET, TP_SLEW_PACKET
 
-__all__ = ["Case", "CASES", "Entry", "ENTRIES", "RENAMED_ENTRIES", "network_box", "real_network", "Stat",
-           "Row", "COLUMNS", "CompareResult"]
+__all__ = ["Case", "CASES", "Entry", "ENTRIES", "RENAMED_ENTRIES", "PHYSICAL", "network_box", "real_network",
+           "calibration_path", "calibrations_missing", "Stat", "Row", "COLUMNS", "CompareResult"]
 
 
 # ---------------------------------------------------------------------------- cases
@@ -34,7 +34,9 @@ class Case:
     ``kind`` groups the cases a controller is built for (:attr:`Entry.cases`):
     ``example`` or ``robustness``; ``plant`` holds plant values set on top of the
     config for the runs only (the controllers are designed from the config as it is:
-    the hold time of the robustness scenario is not something a controller knows).
+    the hold time of the robustness scenario is not something a controller knows);
+    ``calibration`` names the file in ``config/calibration/`` (``aqm calibrate`` of the
+    case's plant, told the case's network) that the ``packet`` profile is designed from.
     """
 
     name: str
@@ -43,6 +45,7 @@ class Case:
     duration: float
     kind: str = ""
     plant: Mapping[str, Any] = field(default_factory=dict)
+    calibration: str = ""
 
     def __post_init__(self) -> None:
         if not self.kind:
@@ -53,18 +56,24 @@ _ROBUSTNESS = ("the paper's robustness scenario: N, C, Tp random signals plus pu
                "250 packets/s, 0.8 s; the controller knows N = 50, C = 300 packets/s, Tp = 0.7 s; "
                "q0 = 100 packets")
 
+#: the physical robustness case's plant values (docs/plant.md, "Scenarios"): the draws held long enough
+#: for flows to live many round trips, Tp slewing instead of jumping, and the senders' retransmission
+#: timer as Linux sets it (ns-3's RFC 6298 timer fires spuriously at these round trips; docs/results.md)
+PHYSICAL = {"robust_resample_period": HOLD_PACKET, "robust_Tp_slew": TP_SLEW_PACKET, "packet_rto": "linux"}
+
 CASES = {
     "example": Case("example", "paper_example.yaml",
                     "the paper's example: designed for N = 50, C = 300 packets/s, Tp = 0.2 s; real "
                     "plant N = 40, C = 250 packets/s, Tp = 0.3 s; q0 = 100 packets; from an empty "
-                    "queue", 100.0),
+                    "queue", 100.0, calibration="packet_example.json"),
     "robustness": Case("robustness", "paper_robustness.yaml",
                        f"{_ROBUSTNESS}; the random values held {HOLD_DEFAULT:g} s (Simulink's Random "
-                       "Number block)", 200.0),
+                       "Number block)", 200.0, calibration="packet_robustness.json"),
     "robustness_slow": Case("robustness_slow", "paper_robustness.yaml",
-                            f"{_ROBUSTNESS}; the random values held {HOLD_PACKET:g} s (flows living many "
-                            "round trips)", 200.0, kind="robustness",
-                            plant={"robust_resample_period": HOLD_PACKET}),
+                            f"{_ROBUSTNESS}; the physical case: the random values held {HOLD_PACKET:g} s "
+                            f"(flows living many round trips), Tp slewing at most {TP_SLEW_PACKET:g} s/s, "
+                            "the senders' retransmission timer as Linux's", 200.0, kind="robustness",
+                            plant=PHYSICAL, calibration="packet_robustness_slow.json"),
 }
 
 
@@ -128,7 +137,28 @@ ENTRIES: dict[str, Entry] = {e.name: e for e in [
     Entry("pie", "PIE (RFC 8033 defaults)"),
     Entry("pie_tuned", "PIE (tuned)"),
     Entry("red", "RED (set for the case)"),
+    Entry("packet", "packet profile (calibrated, noise-aware)", requires=lambda: calibrations_missing()),
 ]}
+
+
+def calibration_path(name: str):
+    """The file ``name`` in ``config/calibration/`` (the source tree's, else an installed one), or None."""
+    from .stack_config import config_dirs
+
+    for d in config_dirs():
+        f = d / "calibration" / name
+        if f.is_file():
+            return f
+    return None
+
+
+def calibrations_missing() -> str | None:
+    """Why the ``packet`` profile cannot be built here (a case's calibration file is missing), or None."""
+    missing = [c.calibration for c in CASES.values() if c.calibration and calibration_path(c.calibration) is None]
+    if missing:
+        return ("the calibration files " + ", ".join(missing) + " are not in config/calibration/ "
+                "(`aqm calibrate` writes them: docs/tuning.md, section 16.7)")
+    return None
 
 #: the controller names before 0.3 ("seed" meant the paper): still accepted by --laws, with a warning
 RENAMED_ENTRIES = {old: old.replace("seed_", "paper_", 1) for old in (

@@ -13,9 +13,10 @@ from typing import Any, Callable, Mapping
 
 from aqm_bringup.closed_loop import PAPER_NOMINAL, PAPER_OPTIMUM, PAPER_REMARK_POINT
 
-from .compare_defs import ENTRIES, network_box, real_network
+from .compare_defs import CASES, ENTRIES, calibration_path, network_box, real_network
 
-__all__ = ["DesignContext", "DESIGNS", "DECAY_SIGMA", "design_cell", "linear_analysis", "boundary_gains"]
+__all__ = ["DesignContext", "DESIGNS", "DECAY_SIGMA", "design_cell", "design_options", "linear_analysis",
+           "boundary_gains"]
 
 
 @dataclass
@@ -50,17 +51,18 @@ def _pid(ctx: DesignContext, kp: float, ki: float, kd: float) -> dict:
             "p_ff": op.p0, "derivative_filter_tc": float(ctx.tuner["derivative_filter_tc"])}
 
 
-def linear_analysis(ctx: DesignContext, kp: float, ki: float, kd: float) -> dict:
+def linear_analysis(ctx: DesignContext, kp: float, ki: float, kd: float, tf: float | None = None) -> dict:
     """Psi and spectral abscissa [1/s] of gains (Kp, Ki, Kd) on the tuner's loop model.
 
     On the nominal network (the one the controller knows) and on the real one
     (the plant's, or the scenario's means); derived coefficients, the tuner's
-    digital loop.
+    digital loop (its derivative filter, or ``tf`` [s]: the one the design chose).
     """
     from aqm_tuner.design import evaluate
     from aqm_tuner.linear_model import operating_point
 
-    kw = ctx.loop_kwargs(coefficients="derived")
+    kw = ctx.loop_kwargs(coefficients="derived",
+                         **({} if tf is None else {"derivative_filter_tc": float(tf)}))
     out = {}
     q0 = ctx.nominal[3]
     for where, net in (("nominal", ctx.nominal[:3]), ("real", real_network(ctx.plant))):
@@ -235,6 +237,52 @@ def _red(ctx: DesignContext):
                 f"w_q = {d.w_q:g}, gentle"}
 
 
+def _packet(ctx: DesignContext):
+    """The ``packet`` profile (aqm_tuner.profiles) designed from the case's calibration file: the
+    network the router measured, the gain factor, extra delay and noise measured, the filter
+    chosen, the profile's anti-windup (``aqm design --profile packet --calibration FILE``)."""
+    from aqm_tuner.calibration import calibration_from_dict
+    from aqm_tuner.design import design
+    from aqm_tuner.params import calibrated_values, controller_values, design_inputs
+    from aqm_tuner.profiles import profile
+
+    c = ctx.options["calibration"]
+    cal = calibration_from_dict(c["document"], source=f"<config/calibration/{c['file']}>")
+    prof = profile("packet")
+    values = dict(calibrated_values({**ctx.tuner, **prof.tuner, "calibration_file": ""}, calibration=cal))
+    result = design(**design_inputs(values)).to_dict()
+    g = result["gains"]
+    ctl = {"law": "pid", **controller_values(result, values), **prof.controller}
+    tf = result["loop"]["derivative_filter_tc"]
+    N, C, Tp = (values[k] for k in ("N", "C", "Tp"))
+    rule = (f"the packet profile from config/calibration/{c['file']} ({cal.model} plant): designed for the "
+            f"network the router measured, N = {N:.4g}, C = {C:.4g} packets/s, Tp = {Tp:.4g} s, gain factor "
+            f"{values['gain_factor']:.3g}, extra delay {values['extra_delay'] * 1e3:.3g} ms, noise "
+            f"{values['noise_rms']:.3g} packets rms; Tf chosen {tf:.3g} s, anti-windup {ctl['anti_windup']}")
+    return ctl, {"gains": dict(g), "rule": rule, "design_psi": result["psi"], "design_cost": result.get("cost"),
+                 "design_abscissa": result["spectral_abscissa"], "derivative_filter_tc": tf,
+                 "calibration": {"file": c["file"], "network": [N, C, Tp], "told": list(cal.told),
+                                 **{k: values[k] for k in ("gain_factor", "extra_delay", "noise_rms")}},
+                 **linear_analysis(ctx, g["Kp"], g["Ki"], g["Kd"], tf=tf)}
+
+
+def design_options(case: str, entry: str, options: Mapping[str, Any]) -> dict:
+    """The ``options`` of a design cell's spec: the sweep's options for ``decay``; for ``packet`` the
+    case's calibration file, its content included (a new calibration is a new cell)."""
+    import json
+
+    if entry == "decay":
+        return dict(options)
+    if entry == "packet":
+        name = CASES[case].calibration
+        path = calibration_path(name) if name else None
+        if path is None:
+            raise ValueError(f"case {case!r} has no calibration file for the packet profile "
+                             f"({name or 'none named'}; `aqm calibrate` writes one)")
+        return {"calibration": {"file": name, "document": json.loads(path.read_text())}}
+    return {}
+
+
 #: entry name -> its design rule
 DESIGNS: dict[str, Callable[[DesignContext], tuple[dict, dict]]] = {
     "paper_optimum": _fixed(PAPER_OPTIMUM, "the paper's published optimum"),
@@ -251,6 +299,7 @@ DESIGNS: dict[str, Callable[[DesignContext], tuple[dict, dict]]] = {
     "pie": _pie(False),
     "pie_tuned": _pie(True),
     "red": _red,
+    "packet": _packet,
 }
 if set(DESIGNS) != set(ENTRIES):          # the catalogue and the rules name the same controllers
     raise ImportError(f"compare_designs.DESIGNS {sorted(DESIGNS)} and compare_defs.ENTRIES "

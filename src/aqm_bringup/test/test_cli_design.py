@@ -251,3 +251,66 @@ def test_packet_profile_json_has_both_certificates_and_the_filter_chosen():
     t = aqm("design", "--profile", "packet", "--gain-factor", "1.4", "--noise-rms", "0.89")
     assert t.returncode == 0 and "fluid model" in t.stdout and "derivative filter" in t.stdout
     assert "calibration" in t.stdout and "anti_windup" in t.stdout
+
+
+# a calibration of the paper's example on the packet plant: told (50, 300, 0.2), measured (40, 250, 0.304)
+EXAMPLE_CALIBRATION = os.path.join(os.path.dirname(__file__), "..", "..", "..", "config", "calibration",
+                                   "packet_example.json")
+
+
+def test_design_from_a_calibration_file_designs_for_the_network_the_router_measured():
+    """Layers: the defaults, the profile, the calibration (its measured network, its gain factor, extra
+    delay and noise), the flags; --calibration-network told designs for the told network with the same
+    plant described against it; a flag wins over the file; the library agrees to 1e-9."""
+    from aqm_tuner.calibration import load_calibration
+    from aqm_tuner.params import TUNER_PARAMS, calibrated_values, design_inputs
+    from aqm_tuner.profiles import profile
+
+    cal = load_calibration(EXAMPLE_CALIBRATION)
+    assert cal.told == (50.0, 300.0, 0.2, 100.0) and cal.network[:3] == pytest.approx((40, 250, 0.304), rel=2e-3)
+    p = aqm("design", "--profile", "packet", "--calibration", EXAMPLE_CALIBRATION, "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    op = d["operating_point"]
+    assert (op["N"], op["C"], op["Tp"], op["q0"]) == pytest.approx(cal.network, rel=1e-12)
+    want = cal.design_values()
+    assert d["calibration"]["gain_factor"] == pytest.approx(want["gain_factor"], rel=1e-12)
+    assert d["noise_rms"] == pytest.approx(want["noise_rms"], rel=1e-12)
+    assert d["calibration_file"]["network"] == "measured" and d["calibration_file"]["told"] == list(cal.told)
+    values = calibrated_values({**{s.name: s.default for s in TUNER_PARAMS}, **profile("packet").tuner,
+                                "calibration_file": EXAMPLE_CALIBRATION})
+    lib = design(**design_inputs(values))
+    assert d["gains"] == pytest.approx(lib.gains.to_dict(), rel=1e-9)
+    # the told network, the plant described against it
+    t = json.loads(aqm("design", "--profile", "packet", "--calibration", EXAMPLE_CALIBRATION,
+                       "--calibration-network", "told", "--json").stdout)
+    assert (t["operating_point"]["N"], t["operating_point"]["Tp"]) == (50.0, 0.2)
+    assert t["calibration"]["gain_factor"] == pytest.approx(cal.design_values(cal.told)["gain_factor"], rel=1e-12)
+    # flags win: the network (the plant described against it) and the gain factor
+    f = json.loads(aqm("design", "--profile", "packet", "--calibration", EXAMPLE_CALIBRATION, "--N", "45",
+                       "--gain-factor", "2", "--json").stdout)
+    assert f["operating_point"]["N"] == 45.0 and f["operating_point"]["C"] == pytest.approx(cal.network[1])
+    assert f["calibration"]["gain_factor"] == 2.0
+    assert f["noise_rms"] == pytest.approx(want["noise_rms"])
+    text = aqm("design", "--profile", "packet", "--calibration", EXAMPLE_CALIBRATION).stdout
+    assert "from " + EXAMPLE_CALIBRATION in text and "the network the router measured" in text
+
+
+@pytest.mark.parametrize("args, text", [
+    (["design", "--calibration", "missing.json"], "calibration file 'missing.json' does not exist"),
+    (["design", "--calibration", EXAMPLE_CALIBRATION, "--N", "45:55"], "--calibration with a box of networks"),
+    (["design", "--calibration", EXAMPLE_CALIBRATION, "--calibration-network", "mine"], "invalid choice: 'mine'"),
+])
+def test_a_refused_calibration_exits_2_with_one_line(args, text):
+    p = aqm(*args)
+    assert p.returncode == 2 and text in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_a_calibration_file_with_a_bad_field_is_refused_by_name(tmp_path):
+    doc = json.loads(open(EXAMPLE_CALIBRATION).read())
+    doc["measured"]["Tp"]["value"] = -0.3
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    p = aqm("design", "--calibration", str(bad))
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert f"calibration file {str(bad)!r}: measured.Tp.value = -0.3 is out of range: must be >= 0" in p.stderr

@@ -177,6 +177,40 @@ def test_the_robust_entry_designs_over_the_case_box():
     assert out["info"]["stable_nominal"] and out["info"]["stable_real"]
 
 
+def test_the_packet_entry_is_the_profile_designed_from_the_cases_calibration(monkeypatch):
+    """The packet profile: designed for the network the router measured (the example's calibration:
+    told (50, 300, 0.2), measured (40, 250, 0.304)) with the gain, delay and noise measured and the
+    profile's anti-windup; the calibration's content is in the cell's spec (a new file, a new cell),
+    the same design as `aqm design --profile packet --calibration FILE`."""
+    import dataclasses
+
+    from aqm_tuner.calibration import load_calibration
+    from aqm_tuner.design import design
+    from aqm_tuner.params import calibrated_values, design_inputs
+    from aqm_tuner.profiles import profile
+
+    cfg = load_stack_config(find_config("paper_example.yaml"))
+    opts = compare.design_options("example", "packet", {})
+    from aqm_bringup.compare_defs import calibration_path
+
+    path = calibration_path("packet_example.json")
+    assert opts["calibration"]["file"] == "packet_example.json" == compare.CASES["example"].calibration
+    assert opts["calibration"]["document"] == json.loads(path.read_text())
+    out = compare.design_cell({"entry": "packet", "tuner": cfg.tuner, "controller": cfg.controller,
+                               "plant": cfg.plant, "options": opts})
+    cal = load_calibration(path)
+    assert out["values"]["anti_windup"] == profile("packet").controller["anti_windup"]
+    assert out["info"]["calibration"]["network"] == list(cal.network[:3])
+    lib = design(**design_inputs(calibrated_values({**cfg.tuner, **profile("packet").tuner},
+                                                   calibration=cal))).to_dict()
+    assert out["info"]["gains"] == pytest.approx(lib["gains"], rel=1e-9)
+    assert out["values"]["derivative_filter_tc"] == lib["loop"]["derivative_filter_tc"]
+    assert out["info"]["stable_real"] and "the network the router measured" in out["info"]["rule"]
+    monkeypatch.setitem(compare.CASES, "example", dataclasses.replace(compare.CASES["example"], calibration=""))
+    with pytest.raises(ValueError, match="case 'example' has no calibration file for the packet profile"):
+        compare.design_options("example", "packet", {})
+
+
 def test_the_robustness_case_runs_at_both_hold_times(tmp_path, capsys):
     """`robustness_slow` is the robustness scenario with its random values held HOLD_PACKET s: the
     same controllers (one design cell for both cases), other runs; the ISE after the transient is
@@ -193,6 +227,12 @@ def test_the_robustness_case_runs_at_both_hold_times(tmp_path, capsys):
     specs = [json.loads(f.read_text())["spec"] for f in (out / "cells").glob("*.json")]
     holds = sorted(s["values"]["aqm_plant"]["robust_resample_period"] for s in specs if "values" in s)
     assert holds == [0.1, 5.0] and sum("entry" in s for s in specs) == 1       # one design cell
+    # the physical case: Tp slews, the senders' timer is Linux's (the default case keeps both as they were)
+    plants = {s["values"]["aqm_plant"]["robust_resample_period"]: s["values"]["aqm_plant"] for s in specs
+              if "values" in s}
+    assert (plants[5.0]["robust_Tp_slew"], plants[5.0]["packet_rto"]) == (0.1, "linux")
+    assert (plants[0.1]["robust_Tp_slew"], plants[0.1]["packet_rto"]) == (0.0, "ns3")
+    assert got["scenarios"]["robustness_slow"]["Tp_rate_max"] == pytest.approx(0.1)
     fast, slow = (next(r["metrics"] for r in got["rows"] if r["case"] == c) for c in ("robustness", "robustness_slow"))
     assert fast["ise"]["mean"] != slow["ise"]["mean"]
     for m in (fast, slow):

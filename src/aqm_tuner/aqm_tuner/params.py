@@ -4,9 +4,12 @@ The nominal network the design is made for, the cost weights, the coefficient
 convention, the digital loop it designs for, the calibration of the plant
 (``gain_factor``, ``extra_delay``), the noise the cost prices (``noise_rms``,
 ``noise_weight``), the range in which the design chooses the derivative filter, and
-how it talks to the controller.  :func:`plant_description` and :func:`design_inputs`
-turn the values into the plant description and the arguments of
-:func:`aqm_tuner.design.design`.
+how it talks to the controller.  A calibration file (``calibration_file``, written by
+``aqm calibrate``) replaces ``gain_factor``, ``extra_delay`` and ``noise_rms`` with the
+values it measured and, with ``calibration_network`` = ``measured`` (the default), N, C,
+Tp with the network the router measured (:func:`calibrated_values`).
+:func:`plant_description` and :func:`design_inputs` turn the values into the plant
+description and the arguments of :func:`aqm_tuner.design.design`.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ _TF_DEFAULT = next(s.default for s in _CONTROLLER_SPECS if s.name == "derivative
 DESIGN_KEYS = ("N", "C", "Tp", "q0", "coefficients", "w1_num", "w1_den", "w2_num", "w2_den",
                "sample_period", "latency", "derivative_filter_tc", "decay", "gain_factor",
                "extra_delay", "noise_rms", "noise_weight", "derivative_filter_min",
-               "derivative_filter_max")
+               "derivative_filter_max", "calibration_file", "calibration_network")
 
 _D = DOMAIN
 _CMAX = _D.weight_coefficient_max
@@ -89,6 +92,12 @@ TUNER_PARAMS = [
     ParamSpec("derivative_filter_max", 0.0, "upper end of the range in which the design "
               "chooses the derivative filter time constant (see derivative_filter_min)", "s",
               min=0.0, max=_D.derivative_filter_max),
+    ParamSpec("calibration_file", "", "a calibration file of `aqm calibrate` (docs/tuning.md section "
+              "16): its gain_factor, extra_delay and noise_rms replace those parameters, described "
+              "against the network designed for ('': none; a file refused names its field and range)"),
+    ParamSpec("calibration_network", "measured", "with a calibration_file: design for the network the "
+              "router measured during the calibration ('measured': it replaces N, C, Tp) or for N, C, Tp "
+              "as set ('told')", choices=("measured", "told")),
     ParamSpec("controller_node", "aqm_pid_controller", "controller node to push gains to "
               "(relative names resolve in the tuner's namespace)", read_only=True),
     ParamSpec("auto_push", True, "push every design to the controller, and re-push when the "
@@ -153,12 +162,66 @@ def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None
     return None
 
 
+#: the calibration files read, by (path, modification time, size): the node checks and designs
+#: with the same file many times
+_CALIBRATIONS: dict = {}
+
+
+def calibrated_values(values: Mapping[str, Any], calibration=None) -> Mapping[str, Any]:
+    """``values`` with a ``calibration_file``'s applied (``values`` itself without one), or
+    ``calibration``'s (a :class:`aqm_tuner.calibration.Calibration`) when given.
+
+    ``calibration_network`` = ``measured``: N, C, Tp become the network the router measured
+    during the calibration; ``told``: they stay.  Then ``gain_factor``, ``extra_delay`` and
+    ``noise_rms`` become the file's, described against that network
+    (:meth:`aqm_tuner.calibration.Calibration.design_values`).  ``q0`` stays the tuner's.
+    ParameterError (a ValueError) naming the file, the field, the value and its range.
+    """
+    path = values.get("calibration_file", "")
+    if not path and calibration is None:
+        return values
+    cal = calibration if calibration is not None else load_calibration_cached(path)
+    out = dict(values)
+    if values.get("calibration_network", "measured") == "measured":
+        out.update(zip(("N", "C", "Tp"), cal.network[:3]))
+    out.update(cal.design_values((out["N"], out["C"], out["Tp"], cal.network[3])))
+    return out
+
+
+def load_calibration_cached(path: str):
+    """:func:`aqm_tuner.calibration.load_calibration`, read again only when the file changed."""
+    import os
+
+    from aqm_common.params import ParameterError
+
+    from .calibration import load_calibration
+
+    try:
+        st = os.stat(path)
+        key = (os.path.abspath(path), st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None
+    if key is not None and key in _CALIBRATIONS:
+        return _CALIBRATIONS[key]
+    try:
+        cal = load_calibration(path)
+    except ParameterError as exc:
+        raise ParameterError(f"calibration_file = {path!r}: {exc}") from None
+    if key is not None:
+        if len(_CALIBRATIONS) > 16:
+            _CALIBRATIONS.clear()
+        _CALIBRATIONS[key] = cal
+    return cal
+
+
 def plant_description(values: Mapping[str, Any]):
     """The plant description (:class:`aqm_tuner.linear_model.LoopModel`) of tuner values:
     the network, the coefficients, the loop and the calibration (``gain_factor``,
-    ``extra_delay``; 1 and 0 when absent).  ValueError naming a bad value."""
+    ``extra_delay``; 1 and 0 when absent; a ``calibration_file``'s: :func:`calibrated_values`).
+    ValueError naming a bad value."""
     from .linear_model import loop_model
 
+    values = calibrated_values(values)
     return loop_model(values["N"], values["C"], values["Tp"], values["q0"],
                       coefficients=values["coefficients"], sample_period=values["sample_period"],
                       latency=values["latency"], derivative_filter_tc=values["derivative_filter_tc"],
@@ -189,6 +252,7 @@ def design_inputs(values: Mapping[str, Any], plant=None) -> dict[str, Any]:
     dict
         A retune can add ``previous=`` (the current design) for a warm start.
     """
+    values = calibrated_values(values)
     return dict(
         plant=plant if plant is not None else plant_description(values),
         w1=(tuple(values["w1_num"]), tuple(values["w1_den"])),

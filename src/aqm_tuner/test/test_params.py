@@ -59,3 +59,34 @@ def test_controller_values_from_a_design_dict():
     assert v == {"kp": 1e-3, "ki": 2e-3, "kd": 3e-4, "p_ff": 0.19, "q_ref": VALUES["q0"],
                  "derivative_filter_tc": VALUES["derivative_filter_tc"]}
     assert all(math.isfinite(x) for x in v.values())
+
+
+def test_a_calibration_file_sets_the_network_and_the_plant_it_measured(tmp_path):
+    """calibration_file: the measured network (calibration_network = measured) or the tuner's own N, C,
+    Tp (told), the plant's gain, delay and noise described against it; q0 stays the tuner's; a refused
+    file is a refused parameter naming the parameter, the field and its range."""
+    import json
+    from pathlib import Path
+
+    from aqm_tuner.calibration import load_calibration
+    from aqm_tuner.params import calibrated_values, design_inputs
+
+    path = Path(__file__).resolve().parents[3] / "config" / "calibration" / "packet_example.json"
+    cal = load_calibration(path)
+    v = {**VALUES, "calibration_file": str(path)}
+    m = calibrated_values(v)
+    assert (m["N"], m["C"], m["Tp"]) == cal.network[:3] and m["q0"] == VALUES["q0"]
+    assert {k: m[k] for k in ("gain_factor", "extra_delay", "noise_rms")} == cal.design_values()
+    t = calibrated_values({**v, "calibration_network": "told"})
+    assert (t["N"], t["C"], t["Tp"]) == (VALUES["N"], VALUES["C"], VALUES["Tp"])
+    assert t["gain_factor"] == pytest.approx(cal.design_values(cal.told)["gain_factor"], rel=1e-12)
+    assert calibrated_values(VALUES) is VALUES                     # no file: the values as they are
+    assert design_inputs(v)["plant"].K == pytest.approx(cal.design_values()["gain_factor"] * cal.operating_point.K)
+    assert check(v) is None and "calibration_file" in DESIGN_KEYS
+    assert "calibration_file = 'none.json': calibration file 'none.json' does not exist" in check(
+        {**VALUES, "calibration_file": "none.json"})
+    doc = json.loads(path.read_text())
+    doc["noise"]["noise_rms"]["value"] = -1.0
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    assert "noise.noise_rms.value = -1.0 is out of range: must be in [0, 1e+06]" in check(
+        {**VALUES, "calibration_file": str(tmp_path / "bad.json")})
