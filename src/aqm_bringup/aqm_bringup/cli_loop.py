@@ -87,6 +87,7 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
                    help="override one parameter, e.g. --set aqm_plant.N=45 (repeatable; the value "
                         "read as ROS reads -p PARAM:=VALUE)")
     _add_parameter_flags(p, PARAMETER_FLAGS)
+    _add_design_flags(p)
     p.add_argument("--out", metavar="DIR", help="output directory (default: results/<verb>-<time>)")
     p.add_argument("--no-plot", action="store_true", help="do not write plots")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
@@ -112,9 +113,41 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
                        help="skip the in-process reference simulation after a lockstep run")
 
 
+def _add_design_flags(p: argparse.ArgumentParser) -> None:
+    """``--profile`` and ``--calibration``: the tuner's design as ``aqm design`` makes it (issue 16)."""
+    from aqm_tuner.profiles import PROFILES
+
+    p.add_argument("--profile", choices=tuple(PROFILES), default=None,
+                   help="a named design (aqm_tuner.profiles): its tuner and controller values, before the "
+                        "config's --set values (e.g. packet: for real TCP)")
+    p.add_argument("--calibration", metavar="FILE.json", default=None,
+                   help="a calibration file of `aqm calibrate` for the tuner (aqm_tuner.calibration_file: "
+                        "the design is for the network the router measured, with the gain, delay and "
+                        "noise measured)")
+
+
+def _design_overrides(args) -> list[tuple[str, str]]:
+    """(origin, ``node.param=value``) of ``--profile`` and ``--calibration``."""
+    from aqm_tuner.profiles import profile
+
+    out = []
+    name = getattr(args, "profile", None)
+    if name:
+        pr = profile(name)
+        for node, values in ((TUNER_NODE, pr.tuner), (CONTROLLER_NODE, pr.controller)):
+            out += [(f"--profile {name}", f"{node}.{k}={v!r}" if not isinstance(v, str) else f"{node}.{k}={v}")
+                    for k, v in values.items()]
+    if getattr(args, "calibration", None):
+        # absolute: the nodes of `aqm run` need not share this directory
+        out.append((f"--calibration {shown(args.calibration)}",
+                    f"{TUNER_NODE}.calibration_file={os.path.abspath(args.calibration)}"))
+    return out
+
+
 def _overrides(args) -> list[tuple[str, str]]:
-    """(origin, ``node.param=value``) for every ``--set`` and every parameter flag."""
-    out = [(f"--set {shown(text)}", text) for text in args.set]
+    """(origin, ``node.param=value``) for ``--profile``, ``--calibration``, every ``--set`` and every
+    parameter flag (the later win)."""
+    out = _design_overrides(args) + [(f"--set {shown(text)}", text) for text in args.set]
     for flag, f in {**PARAMETER_FLAGS, **RUN_PARAMETER_FLAGS}.items():
         raw = getattr(args, _dest(flag), None)
         if raw is not None:
@@ -349,14 +382,20 @@ def _event_json(ev) -> dict[str, Any]:
 
 
 def _header(config, verb: str) -> list[str]:
-    pl, tu = config.plant, config.tuner
+    from aqm_tuner.params import calibrated_values
+
+    pl, told = config.plant, config.tuner
+    tu = calibrated_values(told)          # a calibration file's network, if the tuner has one
+    cal = (f"; calibration {told['calibration_file']}: the network "
+           + ("the router measured" if told["calibration_network"] == "measured" else "as told")
+           if told.get("calibration_file") else "")
     mode = ("lockstep" if pl["real_time_factor"] == 0 else f"real-time factor {pl['real_time_factor']:g}")
     return [
         f"== aqm {verb}: {config.path} ({pl['duration']:g} s simulated"
         + (f", {mode})" if verb == "run" else ")"),
-        f"   tuner designs for  N = {tu['N']:g}, C = {tu['C']:g} packets/s, Tp = {tu['Tp']:g} s, "
+        f"   tuner designs for  N = {tu['N']:.4g}, C = {tu['C']:.4g} packets/s, Tp = {tu['Tp']:.4g} s, "
         f"q0 = {tu['q0']:g} packets ({tu['coefficients']} coefficients, sample period "
-        f"{tu['sample_period']:g} s)",
+        f"{tu['sample_period']:g} s{cal})",
         f"   real plant         N = {pl['N']:g}, C = {pl['C']:g} packets/s, Tp = {pl['Tp']:g} s "
         f"({pl['model']} model, scenario {pl['scenario']})",
     ]

@@ -369,3 +369,23 @@ def test_small_refusals_of_issue_18(tmp_path, args, text):
     rc, out, err = aqm(["simulate", "--no-plot", *args])
     _refused(rc, out, err, text)
     assert "np.float64" not in err
+
+
+def test_profile_and_calibration_flags_set_the_tuner_and_the_controller(tmp_path, no_start):
+    """--profile packet --calibration FILE (issue 16): the profile's tuner and controller values and
+    the calibration file (absolute, the nodes need not share the directory), before --set; the
+    in-process loop designs for the network the calibration measured."""
+    cal = Path(__file__).resolve().parents[3] / "config" / "calibration" / "packet_example.json"
+    rc, out, err = aqm(["simulate", "--profile", "packet", "--calibration", cal, "--duration", "2",
+                        "--no-plot", "--json", "--out", tmp_path / "s"])
+    assert rc == 0, err
+    d = strict_loads(out)["designs"][0]["design"]
+    assert d["operating_point"]["N"] == pytest.approx(40.0) and d["derivative_filter"]["range"] == [0.01, 1.0]
+    rc, out, err = aqm(["run", "--profile", "packet", "--calibration", cal.relative_to(Path.cwd()) if
+                        cal.is_relative_to(Path.cwd()) else cal, "--set", "aqm_tuner.noise_weight=3",
+                        "--out", tmp_path / "r"])
+    assert rc == 0, err
+    config = no_start.started[0][0]
+    assert config.tuner["calibration_file"] == str(cal) and config.tuner["noise_weight"] == 3.0
+    assert config.controller["anti_windup"] == "conditional_integration_pi"
+    assert config.tuner["derivative_filter_max"] == 1.0
