@@ -124,7 +124,8 @@ def _scenario_facts(case: Case, plant: Mapping[str, Any], seeds: Sequence[int]) 
     per_seed = [churn({**pl, "seed": int(s)}, float(pl["duration"])) for s in seeds]
     return {"hold": float(pl["robust_resample_period"]),
             "pulse_period": float(min(pl["robust_N_period"], pl["robust_Tp_period"])),
-            "duty": float(pl["robust_duty"]),
+            "duty": float(pl["robust_duty"]), "Tp_slew": float(pl.get("robust_Tp_slew", 0.0)),
+            "rto": str(pl.get("packet_rto", "ns3")),
             **{k: sum(c[k] for c in per_seed) / len(per_seed) for k in per_seed[0]}}
 
 

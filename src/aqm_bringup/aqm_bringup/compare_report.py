@@ -591,37 +591,46 @@ def _discussion(res: CompareResult) -> list[str]:
 
 
 def _hold_text(res: CompareResult) -> list[str]:
-    """Why the robustness scenario is also run with its random values held longer (the numbers from
-    the scenario itself, :func:`aqm_plant.scenarios.churn`, averaged over the seeds)."""
+    """Why the robustness scenario is also run as a physical case: its random values held longer, Tp
+    slewing, the senders' timer as Linux's (the numbers from the scenario itself,
+    :func:`aqm_plant.scenarios.churn`, averaged over the seeds)."""
     fast, slow = res.scenarios.get("robustness"), res.scenarios.get("robustness_slow")
     if not slow:
         return []
     N, C, Tp = res.networks["robustness_slow"]["real"]
     R0 = res.networks["robustness_slow"]["nominal"][3] / C + Tp
-    text = ("**Why a second hold time.** The paper does not say how often its random N, C and Tp change; "
+    text = ("**Why a physical case.** The paper does not say how often its random N, C and Tp change; "
             f"its figures were made with Simulink's Random Number block, whose sample time is "
-            f"{_g(fast['hold'] if fast else 0.1)} s, and the `robustness` case holds each draw that long. In "
-            "the fluid model that is harmless: N is a real number, a change of N a change of the arrival "
-            "rate. Where the flows are TCP connections (the per-flow and packet plants) every change of N "
-            "starts or resets connections")
+            f"{_g(fast['hold'] if fast else 0.1)} s, and the `robustness` case holds each draw that long, Tp "
+            "jumping to each new value. In the fluid model that is harmless: N is a real number, a change of "
+            "N a change of the arrival rate. Where the flows are TCP connections (the per-flow and packet "
+            "plants) every change of N starts or resets connections")
     if fast:
         text += (f": at {_g(fast['hold'])} s, {_g(fast['flow_starts'])} connections start and "
                  f"{_g(fast['flow_stops'])} are reset every second, the median flow started lives "
                  f"{_g(fast['median_flow_life'])} s, {_g(fast['median_flow_life'] / R0, '.2g')} of a round trip "
-                 f"(R0 = q0/C + Tp = {_g(R0)} s at the scenario's means), and Tp steps "
-                 f"{_g(fast['Tp_changes'])} times a second")
-    text += (". A flow that lives less than a round trip never leaves slow start: it cannot fill the "
-             "link, whatever the AQM does, and its handshakes and resets are packets the queue counts. "
-             f"Here every draw is held {_g(slow['hold'])} s, chosen so that the flows live many round trips "
-             f"and Tp changes no faster than a round trip: {_g(slow['flow_starts'])} connections start and "
-             f"{_g(slow['flow_stops'])} are reset per second, the median flow started lives "
-             f"{_g(slow['median_flow_life'])} s ({_g(slow['median_flow_life'] / R0, '.2g')} round trips), Tp "
-             f"changes every {_g(1 / slow['Tp_changes'] if slow['Tp_changes'] else math.inf)} s "
-             f"({_g(1 / slow['Tp_changes'] / R0 if slow['Tp_changes'] else math.inf, '.2g')} round trips), "
-             f"and each {_g(slow['pulse_period'] * slow['duty'])} s that a pulse of N or Tp is on or off "
-             f"still holds {_g(slow['pulse_period'] * slow['duty'] / slow['hold'], '.2g')} draws. The "
-             "controllers are the robustness scenario's (a design does not know the hold time); "
-             "`robust_resample_period` sets it (docs/plant.md).")
+                 f"(R0 = q0/C + Tp = {_g(R0)} s at the scenario's means), and Tp jumps "
+                 f"{_g(fast['Tp_changes'])} times a second, by up to {_g(fast['Tp_rate_max'] * 0.01)} s at once")
+    text += (". A flow that lives less than a round trip never leaves slow start: it cannot fill the link, "
+             "whatever the AQM does, and its handshakes and resets are packets the queue counts; a jump of Tp "
+             "beyond the senders' retransmission timers makes every flow time out at once. The physical case "
+             f"(`robustness_slow`) holds every draw {_g(slow['hold'])} s: {_g(slow['flow_starts'])} connections "
+             f"start and {_g(slow['flow_stops'])} are reset per second, the median flow started lives "
+             f"{_g(slow['median_flow_life'])} s ({_g(slow['median_flow_life'] / R0, '.2g')} round trips), and "
+             f"each {_g(slow['pulse_period'] * slow['duty'])} s that a pulse of N or Tp is on or off still holds "
+             f"{_g(slow['pulse_period'] * slow['duty'] / slow['hold'], '.2g')} draws")
+    if slow.get("Tp_slew"):
+        text += (f"; Tp moves towards each new value at most {_g(slow['Tp_slew'])} s per second "
+                 f"({_g(100 * slow['Tp_slew'] * R0, '.2g')} % of R0 within a round trip: the senders' RTT "
+                 "estimators follow it), a route that changes no faster than a round trip")
+    if slow.get("rto") == "linux":
+        text += ("; and the senders' retransmission timer is Linux's, RTO = SRTT + max(200 ms, 4 RTTVAR) "
+                 f"(`packet_rto: linux`): ns-3's default one (RFC 6298 with a 1 ms clock, at least 1 s) fires "
+                 f"spuriously at round trips above its 1 s floor (R0 = {_g(R0)} s here) even on a constant "
+                 "network, because the RTT sample of every ack keeps its RTTVAR far below the queue's swings "
+                 "([docs/plant.md](plant.md) measures it on the scenario's mean network)")
+    text += (". The controllers are the robustness scenario's (a design does not know these); "
+             "`robust_resample_period`, `robust_Tp_slew` and `packet_rto` set them (docs/plant.md).")
     return [text]
 
 
@@ -642,7 +651,7 @@ def _hold_discussion(res: CompareResult) -> list[str]:
     parts, wider = [], []
     for p in plants:
         bits = []
-        for e in ("optimum", "paper_optimum_known", "red"):
+        for e in ("packet", "optimum", "paper_optimum_known", "red"):
             if e in res.designs.get("robustness_slow", {}) and e in res.designs.get("robustness", {}):
                 v = {k: (_m(res, "robustness_slow", e, p, k), _m(res, "robustness", e, p, k))
                      for k in ("q_p50", "q_p5", "q_p95", "utilisation", "timeouts")}
@@ -658,8 +667,8 @@ def _hold_discussion(res: CompareResult) -> list[str]:
             text += (f"; the lowest ISE after the transient of the controllers run: {ENTRIES[b_slow].label} "
                      f"({ENTRIES[b_fast].label})")
         parts.append(text)
-    text = (f"**The two hold times.** Each value with the random values held {_g(hs)} s, in brackets held "
-            f"{_g(hf)} s: " + "; ".join(parts) + ".")
+    text = (f"**The two cases.** Each value in the physical case (held {_g(hs)} s), in brackets the default "
+            f"case (held {_g(hf)} s): " + "; ".join(parts) + ".")
     if wider and all(wider):
         text += (f" The queue's p5–p95 range is wider at {_g(hs)} s for every one of these: a draw held "
                  "longer is a disturbance inside the loop's band, where a draw held 0.1 s is one the "
@@ -789,7 +798,7 @@ def document(res: CompareResult, *, figures: Sequence[str], command: str, versio
     figs = {f.rsplit("/", 1)[-1]: f for f in figures}
     for case in res.cases:
         title = {"example": "The paper's example", "robustness": "The robustness scenario",
-                 "robustness_slow": "The robustness scenario at the physical hold time"}.get(case, case)
+                 "robustness_slow": "The robustness scenario, the physical case"}.get(case, case)
         out += [f"## {title}", "", CASES[case].title[0].upper() + CASES[case].title[1:] + ".", ""]
         if case == "robustness_slow":
             out += _hold_text(res) + [""]

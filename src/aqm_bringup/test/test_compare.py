@@ -218,10 +218,14 @@ def test_the_robustness_case_runs_at_both_hold_times(tmp_path, capsys):
     out = tmp_path / "cmp"
     argv = ["compare", "--cases", "robustness,robustness_slow", "--laws", "red", "--plants", "fluid",
             "--seeds", "1", "--duration", "12", "--transient", "6", "--out", str(out), "--workers", "1",
-            "--json", "--no-plot"]
+            "--json", "--no-plot", "--doc", str(tmp_path / "results.md")]
     assert main(argv) == 0
     got = json.loads(capsys.readouterr().out)
     assert got["scenarios"]["robustness"]["hold"] == 0.1 and got["scenarios"]["robustness_slow"]["hold"] == 5.0
+    assert [(got["scenarios"][c]["Tp_slew"], got["scenarios"][c]["rto"]) for c in ("robustness", "robustness_slow")] \
+        == [(0.0, "ns3"), (0.1, "linux")]
+    doc = (tmp_path / "results.md").read_text()
+    assert "**Why a physical case.**" in doc and "`packet_rto: linux`" in doc and "0.1 s per second" in doc
     assert got["scenarios"]["robustness"]["flow_starts"] > 10 * got["scenarios"]["robustness_slow"]["flow_starts"]
     assert got["designs"]["robustness"]["red"] == got["designs"]["robustness_slow"]["red"]
     specs = [json.loads(f.read_text())["spec"] for f in (out / "cells").glob("*.json")]
