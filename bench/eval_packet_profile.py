@@ -50,18 +50,27 @@ def entry_values(case: str, entry: str) -> dict:
 def profile_values(args, tuner: dict):
     """The packet profile's design and the controller values the tuner would push."""
     from aqm_tuner.design import design
-    from aqm_tuner.params import controller_values, design_inputs
+    from aqm_tuner.params import calibrated_values, controller_values, design_inputs
     from aqm_tuner.profiles import profile
 
     prof = profile("packet")
     values = {**tuner, **prof.tuner}
+    cal = None
+    if args.calibration:
+        from aqm_tuner.calibration import load_calibration
+        cal = load_calibration(args.calibration)
+        values = dict(calibrated_values(values, calibration=cal))
     if args.profile_network:
         values.update(zip(("N", "C", "Tp"), args.profile_network))
     for key in ("gain_factor", "extra_delay", "noise_rms", "noise_weight"):
         if getattr(args, key) is not None:
             values[key] = getattr(args, key)
+    values.update(args.tuner_values)
     result = design(**design_inputs(values)).to_dict()
     ctl = {"law": "pid", **controller_values(result, values), **prof.controller}
+    if args.p_ff == "equilibrium":          # the equilibrium p the calibration measured, p0 / its gain factor
+        ctl["p_ff"] = float(result["operating_point"]["p0"]) / (cal.equilibrium["gain_factor"].value if cal
+                                                                 else values["gain_factor"])
     if args.anti_windup:
         ctl["anti_windup"] = args.anti_windup
     return ctl, result
@@ -134,9 +143,16 @@ def main(argv=None) -> int:
     p.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
                    help="a plant value of the runs (repeatable)")
     p.add_argument("--no-profile", action="store_true", help="only the entries")
+    p.add_argument("--calibration", default=None, metavar="FILE.json",
+                   help="the profile from this calibration file (as compare's packet entry), then the flags")
+    p.add_argument("--tuner", action="append", default=[], metavar="KEY=VALUE",
+                   help="a tuner value of the profile's design (repeatable; e.g. w1_num=[0.02,2])")
+    p.add_argument("--p-ff", dest="p_ff", choices=("p0", "equilibrium"), default="p0",
+                   help="the profile's feed-forward: the fluid p0 (as the tuner pushes it) or p0 / gain factor")
     args = p.parse_args(argv)
     from aqm_common.params import parse_value_text
     extra = {k: parse_value_text(v) for k, _, v in (a.partition("=") for a in args.plant)}
+    args.tuner_values = {k: parse_value_text(v) for k, _, v in (a.partition("=") for a in args.tuner)}
     from aqm_common.interfaces import TUNER_NODE
 
     seeds = [int(s) for s in args.seeds.split(",")]
