@@ -65,7 +65,12 @@ from aqm_common.params import ParameterError, ParamSpec, validate
 from aqm_common.text import fmt, table
 
 __all__ = ["FLAGS", "CalibrationData", "data_from_trace", "Plan", "plan_experiment", "run_experiment",
-           "analyse", "plot_calibration", "add_arguments", "run"]
+           "analyse", "plot_calibration", "fit_doubts", "add_arguments", "run"]
+
+#: a fit is doubted when its gain factor's 95 % interval is wider than this share of the value on
+#: either side, or when it and the equilibrium's gain factor (the independent route) differ by more
+#: than AGREEMENT (issue 16's criterion for the two routes)
+WIDTH, AGREEMENT = 0.25, 0.10
 
 #: the experiment's flags: their defaults and ranges (0 for period, omega_max and equilibrium:
 #: chosen from the network, see :func:`plan_experiment`)
@@ -613,7 +618,33 @@ def _summary(c) -> str:
     clamped = c.experiment.get("clamped_samples", 0)
     if clamped:
         lines.append(f"   note: p + excitation left [0, 1] at {clamped} samples (clamped)")
+    doubts = fit_doubts(c)
+    if doubts:
+        lines.append("   warning: the fit is not a usable plant description (" + "; ".join(doubts)
+                     + "); the design values above are still the fit's: --gain-factor "
+                     f"{eq['gain_factor'].value:.4g} --extra-delay 0 describes the plant by its equilibrium "
+                     "alone (docs/tuning.md, section 16.6)")
     return "\n".join(lines)
+
+
+def fit_doubts(c) -> list[str]:
+    """Why the (kappa, tau) fit of calibration ``c`` should not be trusted, as text ([]: no doubt).
+
+    Two checks, both on numbers the file holds: the gain factor's 95 % interval wider than
+    :data:`WIDTH` of the value on either side, and the fit's gain factor against the
+    equilibrium's (p0 / p at q0, an independent route) beyond :data:`AGREEMENT`.
+    """
+    g, eq = c.gain_factor, c.equilibrium["gain_factor"]
+    out = []
+    width = max(g.high - g.value, g.value - g.low) / g.value
+    if width > WIDTH:
+        out.append(f"its gain factor's 95 % interval [{g.low:.3g}, {g.high:.3g}] is +-{100 * width:.0f} % "
+                   f"of {g.value:.3g}, more than {100 * WIDTH:g} %")
+    ratio = g.value / eq.value
+    if abs(ratio - 1.0) > AGREEMENT:
+        out.append(f"its gain factor {g.value:.3g} and the equilibrium's {eq.value:.3g} differ by "
+                   f"{100 * abs(ratio - 1):.0f} %, more than {100 * AGREEMENT:g} %")
+    return out
 
 
 def _networks_text(c) -> str:

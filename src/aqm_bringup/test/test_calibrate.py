@@ -6,11 +6,12 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from aqm_bringup.calibrate import analyse, data_from_trace, measure, plan_experiment, run_experiment
+from aqm_bringup.calibrate import analyse, data_from_trace, fit_doubts, measure, plan_experiment, run_experiment
 from aqm_bringup.cli import main
 from aqm_tuner.calibration import load_calibration
 
@@ -113,6 +114,24 @@ def test_show_checks_a_file_and_overlays_only_its_network(tmp_path, capsys):
     assert main(["calibrate", "--show", str(tmp_path / "bad.json")]) == 2
     err = capsys.readouterr().err
     assert "version = 7 is not supported" in err and "Traceback" not in err
+
+
+CALIBRATIONS = Path(__file__).resolve().parents[3] / "config" / "calibration"
+
+
+@pytest.mark.parametrize("name, doubts", [("packet_example.json", 0), ("packet_robustness_slow.json", 0),
+                                          ("packet_robustness.json", 2)])
+def test_a_doubtful_fit_is_named_as_such(name, doubts, capsys):
+    """The shipped calibrations: the robustness scenario's mean network with ns-3's timer (R0 = 1.2 s)
+    gives a fit of +-62 % that disagrees with its equilibrium by 28 %; Linux's timer and the example
+    give fits within 16 % that agree within 2 %. `--show` says so and what the equilibrium alone gives."""
+    cal = load_calibration(CALIBRATIONS / name)
+    assert len(fit_doubts(cal)) == doubts
+    assert main(["calibrate", "--show", str(CALIBRATIONS / name), "--no-plot"]) == 0
+    text = capsys.readouterr().out
+    assert ("warning: the fit is not a usable plant description" in text) == bool(doubts)
+    if doubts:
+        assert "differ by 28 %" in text and "--gain-factor 2.009 --extra-delay 0" in text
 
 
 def test_ctrl_c_exits_130_and_leaves_no_file(tmp_path):
