@@ -461,13 +461,7 @@ def calibration_from_dict(doc: Any, source: str = "<dict>") -> Calibration:
     from .params import TUNER_PARAMS
 
     specs = {s.name: s for s in TUNER_PARAMS}
-    network = []
-    for k in ("N", "C", "Tp", "q0"):
-        v = rd.get(net, k, "network")
-        try:
-            network.append(float(validate(specs[k], v if v is not None else math.nan)))
-        except ParameterError as exc:
-            raise rd.fail(f"network.{exc}") from None
+    network = _network_values(rd, net, "network", specs)
     try:
         op = operating_point(*network)
     except ValueError as exc:
@@ -588,17 +582,22 @@ def calibration_from_dict(doc: Any, source: str = "<dict>") -> Calibration:
                        source if not source.startswith("<") else None, version)
 
 
+def _network_values(rd: _Reader, d: Mapping, where: str, specs: Mapping) -> list[float]:
+    """N, C, Tp, q0 of the object ``d`` (the field ``where``), each checked against the tuner's range."""
+    out = []
+    for k in ("N", "C", "Tp", "q0"):
+        v = rd.get(d, k, where)
+        try:
+            out.append(float(validate(specs[k], v if v is not None else math.nan)))
+        except ParameterError as exc:
+            raise rd.fail(f"{where}.{exc}") from None
+    return out
+
+
 def _networks(rd: _Reader, doc: Mapping, plant: Mapping, specs: Mapping, network: tuple):
     """Version 2's ``told``, ``measured`` and ``plant.network``, checked; ``network`` (the fits'
     reference) must be the measured N, C, Tp and the told q0."""
-    told_d = rd.get(doc, "told", "", dict)
-    told = []
-    for k in ("N", "C", "Tp", "q0"):
-        v = rd.get(told_d, k, "told")
-        try:
-            told.append(float(validate(specs[k], v if v is not None else math.nan)))
-        except ParameterError as exc:
-            raise rd.fail(f"told.{exc}") from None
+    told = _network_values(rd, rd.get(doc, "told", "", dict), "told", specs)
     m = rd.get(doc, "measured", "", dict)
     measured = {}
     for k, want in zip(("N", "C", "Tp"), network):
