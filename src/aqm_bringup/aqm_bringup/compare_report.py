@@ -347,6 +347,8 @@ def _g(x: float, spec: str = ".3g") -> str:
 
 def _list(items: Sequence[str]) -> str:
     items = list(items)
+    if not items:
+        return "none"
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
@@ -567,10 +569,10 @@ def _discussion(res: CompareResult) -> list[str]:
                 + _list([f"{ENTRIES[e].label} holds the median queue at {_g(m('example', e, 'q_p50', 'packet'))} "
                          f"packets (p5–p95 {_g(m('example', e, 'q_p5', 'packet'))}–"
                          f"{_g(m('example', e, 'q_p95', 'packet'))})" for e in ex])
-                + ". Whether the ranking of the laws by ISE carries over to real TCP: Kendall's tau between "
-                "the fluid and the packet plant "
-                + _list([f"{fmt(t, '.3f')} ({c})" for c, t in taus.items()])
-                + " (the claims above).")
+                + (". Whether the ranking of the laws by ISE carries over to real TCP: Kendall's tau between "
+                   "the fluid and the packet plant " + _list([f"{fmt(t, '.3f')} ({c})" for c, t in taus.items()])
+                   + " (the claims above)" if taus else "")
+                + ".")
         if "flows" in res.plants:
             tf = {c: _kendall(res, c, "fluid", "flows")[0] for c in taus}
             closer = [c for c in taus if tf[c] > taus[c]]

@@ -253,3 +253,16 @@ def test_the_report_only_reads_the_shared_definitions():
     mods = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                      check=True).stdout.replace("'", '"'))
     assert mods == ["aqm_bringup.compare_defs", "aqm_bringup.compare_report"]
+
+
+def test_a_document_of_the_packet_plant_alone(tmp_path, capsys):
+    """`--plants packet --doc` without the fluid plant: the packet plant's discussion has no Kendall's
+    tau to give (it compares with the fluid plant) and says nothing of it, instead of failing."""
+    if plant_models()["packet"] is not None:
+        pytest.skip(plant_models()["packet"])
+    argv = ["compare", "--cases", "example", "--laws", "red", "--plants", "packet", "--seeds", "1",
+            "--duration", "3", "--transient", "1", "--out", str(tmp_path / "cmp"), "--workers", "1",
+            "--no-plot", "--doc", str(tmp_path / "results.md")]
+    assert main(argv) == 0
+    doc = (tmp_path / "results.md").read_text()
+    assert "**The packet-level plant**" in doc and "Kendall's tau between the fluid and the packet" not in doc
