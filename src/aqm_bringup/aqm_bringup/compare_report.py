@@ -623,8 +623,8 @@ def _hold_text(res: CompareResult) -> list[str]:
              f"{_g(slow['pulse_period'] * slow['duty'] / slow['hold'], '.2g')} draws")
     if slow.get("Tp_slew"):
         text += (f"; Tp moves towards each new value at most {_g(slow['Tp_slew'])} s per second "
-                 f"({_g(100 * slow['Tp_slew'] * R0, '.2g')} % of R0 within a round trip: the senders' RTT "
-                 "estimators follow it), a route that changes no faster than a round trip")
+                 f"({_g(slow['Tp_slew'] * R0, '.2g')} s within a round trip, {_g(100 * slow['Tp_slew'], '.2g')} % of "
+                 "R0: the senders' RTT estimators follow it), a route that changes no faster than a round trip")
     if slow.get("rto") == "linux":
         text += ("; and the senders' retransmission timer is Linux's, RTO = SRTT + max(200 ms, 4 RTTVAR) "
                  f"(`packet_rto: linux`): ns-3's default one (RFC 6298 with a 1 ms clock, at least 1 s) fires "
