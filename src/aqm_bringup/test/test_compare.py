@@ -225,7 +225,8 @@ def test_the_robustness_case_runs_at_both_hold_times(tmp_path, capsys):
     assert [(got["scenarios"][c]["Tp_slew"], got["scenarios"][c]["rto"]) for c in ("robustness", "robustness_slow")] \
         == [(0.0, "ns3"), (0.1, "linux")]
     doc = (tmp_path / "results.md").read_text()
-    assert "**Why a physical case.**" in doc and "`packet_rto: linux`" in doc and "0.1 s per second (0.12 s within a round trip, 10 % of R0" in doc
+    assert "**Why a physical case.**" in doc and "`packet_rto: linux`" in doc
+    assert "0.1 s per second (0.12 s within a round trip, 10 % of R0" in doc
     assert got["scenarios"]["robustness"]["flow_starts"] > 10 * got["scenarios"]["robustness_slow"]["flow_starts"]
     assert got["designs"]["robustness"]["red"] == got["designs"]["robustness_slow"]["red"]
     specs = [json.loads(f.read_text())["spec"] for f in (out / "cells").glob("*.json")]
