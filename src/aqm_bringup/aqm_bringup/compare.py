@@ -42,10 +42,11 @@ from aqm_common.params import ParameterError, did_you_mean, validate
 
 from .compare_defs import (CASES, COLUMNS, ENTRIES, RENAMED_ENTRIES, Case, CompareResult, Entry, Row, Stat,
                            network_box, real_network, segments)
-from .compare_designs import DECAY_SIGMA, DesignContext, boundary_gains, design_cell, linear_analysis
+from .compare_designs import (DECAY_SIGMA, DesignContext, boundary_gains, design_cell, design_options,
+                              linear_analysis)
 
 __all__ = ["Case", "Entry", "CASES", "ENTRIES", "COLUMNS", "plant_models", "available_entries",
-           "design_cell", "CompareResult", "Row", "Stat", "compare", "add_arguments", "run", "network_box",
+           "design_cell", "design_options", "CompareResult", "Row", "Stat", "compare", "add_arguments", "run", "network_box",
            "real_network", "boundary_gains", "linear_analysis", "DesignContext", "DECAY_SIGMA",
            "RENAMED_ENTRIES"]
 
@@ -126,7 +127,8 @@ def _scenario_facts(case: Case, plant: Mapping[str, Any], seeds: Sequence[int]) 
     per_seed = [churn({**pl, "seed": int(s)}, float(pl["duration"])) for s in seeds]
     return {"hold": float(pl["robust_resample_period"]),
             "pulse_period": float(min(pl["robust_N_period"], pl["robust_Tp_period"])),
-            "duty": float(pl["robust_duty"]),
+            "duty": float(pl["robust_duty"]), "Tp_slew": float(pl.get("robust_Tp_slew", 0.0)),
+            "rto": str(pl.get("packet_rto", "ns3")),
             **{k: sum(c[k] for c in per_seed) / len(per_seed) for k in per_seed[0]}}
 
 
@@ -159,7 +161,7 @@ def compare(cases: Sequence[str], entries: Sequence[str], plants: Sequence[str],
                 if not ENTRIES[e].applies(c):
                     continue
                 dspecs.append({"entry": e, "tuner": v[TUNER_NODE], "controller": v[CONTROLLER_NODE],
-                               "plant": v[PLANT_NODE], "options": options if e == "decay" else {}})
+                               "plant": v[PLANT_NODE], "options": design_options(c, e, options)})
                 dkeys.append((c, e))
         douts = run_cells(DESIGN_CELL, dspecs, executor=executor, cache=cache, fresh=fresh,
                           labels=[f"design {c} / {e}" for c, e in dkeys], progress=progress)

@@ -215,7 +215,7 @@ class LocalExecutor(Executor):
             raise ValueError(f"workers = {workers!r} is out of range: must be >= 1")
         self.workers = workers
         self._pool = None
-        self.description = ("in this process" if workers == 1
+        self.description = ("the calling process" if workers == 1
                             else f"{workers} local processes")
 
     def run(self, fn_path: str, specs: Sequence[dict]) -> Iterator[tuple[int, dict]]:
