@@ -163,18 +163,21 @@ _handle_type = None
 
 
 def create_subscription_with_publisher_gid(node, msg_type, topic: str,
-                                           callback: Callable[[Any, dict], None], qos):
-    """``node.create_subscription(msg_type, topic, callback, qos)`` whose info has ``publisher_gid``.
+                                           callback: Callable[[Any, dict], None], qos,
+                                           raw: bool = False):
+    """``node.create_subscription(msg_type, topic, callback, qos, raw=raw)`` whose info has
+    ``publisher_gid``.
 
     ``callback(msg, info)``: ``info["publisher_gid"]`` is the publisher's GID
-    (:data:`GID_SIZE` bytes).  The subscription is in the node's default
+    (:data:`GID_SIZE` bytes); ``msg`` the message's CDR bytes when ``raw`` (no
+    deserialisation: the caller reads the fields it needs).  The subscription is in the node's default
     callback group and is destroyed with ``node.destroy_subscription`` as any
     other.  Falls back to ``node.create_subscription`` (no ``publisher_gid``)
     when :func:`publisher_gid_supported` gives a reason.
     """
     global _handle_type
     if _load() is None:
-        return node.create_subscription(msg_type, topic, callback, qos)
+        return node.create_subscription(msg_type, topic, callback, qos, raw=raw)
     from rclpy.event_handler import SubscriptionEventCallbacks
     from rclpy.subscription import Subscription
     from rclpy.type_support import check_is_valid_msg_type
@@ -187,7 +190,7 @@ def create_subscription_with_publisher_gid(node, msg_type, topic: str,
     with node.handle:
         handle = _handle_type(node.handle, msg_type, topic, qos.get_c_qos_profile())
     try:
-        sub = Subscription(handle, msg_type, topic, callback, group, qos, False,
+        sub = Subscription(handle, msg_type, topic, callback, group, qos, raw,
                            event_callbacks=SubscriptionEventCallbacks())
     except Exception:
         handle.destroy_when_not_in_use()

@@ -10,6 +10,10 @@
   shutdown; exit status 2 with a one-line reason for refused start-up parameters,
   a missing or malformed ``--params-file`` or ROS arguments rcl refuses), and
   :func:`quiet_on_shutdown` for callbacks that may run while SIGINT shuts down.
+- :func:`end_of_run`: what a node calls when its work is done (the plant at its
+  ``duration``): in a process of its own the process ends; where nodes are composed
+  in one process (:mod:`aqm_bringup.stack`) the composition decides
+  (:func:`set_end_of_run`).
 """
 
 from __future__ import annotations
@@ -19,18 +23,21 @@ import os
 import re
 import sys
 import tempfile
+import weakref
 from typing import Any, Callable, Iterable, Mapping
 
 import rclpy
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.exceptions import InvalidParameterValueException, ParameterNotDeclaredException
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from . import cdr
+from .executor import LoopExecutor
 from .interfaces import LOOP_QOS_DEPTH
 from .params import ParameterError, ParamSpec, did_you_mean, validate
 from .timeutil import ns_to_stamp, stamp_to_ns
@@ -38,7 +45,8 @@ from .timeutil import ns_to_stamp, stamp_to_ns
 __all__ = [
     "NodeParameters", "loop_qos", "latched_qos", "time_msg", "time_ns",
     "DiagnosticPublisher", "run_node", "quiet_on_shutdown", "as_declared_type",
-    "explain_refusal", "ros_arguments_problem",
+    "explain_refusal", "ros_arguments_problem", "read_point_stamped", "end_of_run",
+    "set_end_of_run",
 ]
 
 _TYPES = {
@@ -291,22 +299,37 @@ def time_ns(stamp: Time) -> int:
     return stamp_to_ns(stamp.sec, stamp.nanosec)
 
 
+def read_point_stamped(data: bytes) -> tuple[int, float, float, float]:
+    """``(stamp [ns], x, y, z)`` of a serialised ``geometry_msgs/PointStamped``.
+
+    :func:`aqm_common.cdr.read_point_stamped` for plain CDR (what every ROS 2 Jazzy
+    rmw sends), rclpy's ``deserialize_message`` for anything else.
+    """
+    try:
+        sec, nanosec, x, y, z = cdr.read_point_stamped(data)
+    except cdr.CdrError:
+        from geometry_msgs.msg import PointStamped
+        from rclpy.serialization import deserialize_message
+
+        m = deserialize_message(data, PointStamped)
+        sec, nanosec, x, y, z = m.header.stamp.sec, m.header.stamp.nanosec, m.point.x, m.point.y, m.point.z
+    return stamp_to_ns(sec, nanosec), x, y, z
+
+
 class DiagnosticPublisher:
     """Publishes one ``DiagnosticStatus`` of numeric key/values as a ``DiagnosticArray``.
 
     Values are written with ``repr`` so that they parse back to the same float
-    (:func:`aqm_common.interfaces.diagnostic_values`).  The message objects are
-    reused, which keeps a publish at a few tens of microseconds.
+    (:func:`aqm_common.interfaces.diagnostic_values`).  The message is written as
+    its CDR bytes (:func:`aqm_common.cdr.diagnostic_array`): rclpy's conversion of a
+    message object of 25 key/values cost three times the send itself.
     """
 
     def __init__(self, node, topic: str, status_name: str, qos: QoSProfile | None = None,
                  hardware_id: str = "aqm") -> None:
         self._pub = node.create_publisher(DiagnosticArray, topic, qos or loop_qos())
-        self._msg = DiagnosticArray()
-        self._status = DiagnosticStatus(name=status_name, hardware_id=hardware_id)
-        self._msg.status = [self._status]
-        self._keys: tuple[str, ...] = ()
-        self._kvs: list[KeyValue] = []
+        self._name = status_name
+        self._hardware_id = hardware_id
 
     @property
     def topic(self) -> str:
@@ -318,17 +341,34 @@ class DiagnosticPublisher:
 
     def publish(self, stamp_ns: int, values: Mapping[str, Any], message: str = "",
                 level: int = 0) -> None:
-        keys = tuple(values)
-        if keys != self._keys:
-            self._kvs = [KeyValue(key=k) for k in keys]
-            self._status.values = self._kvs
-            self._keys = keys
-        for kv, v in zip(self._kvs, values.values()):
-            kv.value = v if isinstance(v, str) else repr(float(v))
-        self._status.level = bytes([level])
-        self._status.message = message
-        self._msg.header.stamp = time_msg(stamp_ns)
-        self._pub.publish(self._msg)
+        sec, nanosec = ns_to_stamp(stamp_ns)
+        pairs = [(k, v if isinstance(v, str) else repr(float(v))) for k, v in values.items()]
+        self._pub.publish(cdr.diagnostic_array(sec, nanosec, "", level, self._name, message,
+                                               self._hardware_id, pairs))
+
+
+#: context -> what end_of_run does for the nodes in it (default: shut the context down)
+_END_OF_RUN: "weakref.WeakKeyDictionary[Any, Callable[[Any], None]]" = weakref.WeakKeyDictionary()
+
+
+def set_end_of_run(context, action: Callable[[Any], None]) -> None:
+    """What :func:`end_of_run` does for the nodes of ``context``: ``action(node)``."""
+    _END_OF_RUN[context] = action
+
+
+def end_of_run(node) -> None:
+    """``node`` has done its work (the plant reached its ``duration``).
+
+    A node in a process of its own (:func:`run_node`) shuts its context down: the
+    executor stops and the process exits with status 0.  Nodes composed in one process
+    share a context, whose composer says what happens (:func:`set_end_of_run`: for
+    ``aqm run --single-process`` the run goes on until its recorder has every answer).
+    """
+    action = _END_OF_RUN.get(node.context)
+    if action is None:
+        node.context.try_shutdown()
+    else:
+        action(node)
 
 
 def quiet_on_shutdown(node, callback: Callable[..., Any]) -> Callable[..., Any]:
@@ -426,14 +466,16 @@ def _quiet_init(args: list[str] | None) -> None:
 
 
 def run_node(node_factory: Callable[[], Any], args: list[str] | None = None,
-             executor_factory: Callable[[], Any] = SingleThreadedExecutor) -> int:
+             executor_factory: Callable[[], Any] = LoopExecutor) -> int:
     """Create the node, spin until SIGINT/SIGTERM or shutdown, clean up; return an exit status.
 
-    Refused start-up input ends the process with status 2 and one line on stderr
-    (``error: ...``), the node never half-started: a start-up parameter the node
-    refuses, a missing or malformed ``--params-file``, ROS arguments rcl refuses.
-    After the executor stops, the node's ``close()`` (if any) runs before it is
-    destroyed.
+    ``node_factory`` makes one node, or a list of nodes to spin on one executor (a
+    composed stack, :mod:`aqm_bringup.stack`).  Refused start-up input ends the process
+    with status 2 and one line on stderr (``error: ...``), the node never half-started:
+    a start-up parameter the node refuses, a missing or malformed ``--params-file``, ROS
+    arguments rcl refuses.  The executor is :class:`aqm_common.executor.LoopExecutor`
+    unless the node asks for another.  After the executor stops, each node's
+    ``close()`` (if any) runs before it is destroyed.
     """
     argv = list(sys.argv if args is None else args)
     problem = ros_arguments_problem(argv)
@@ -445,12 +487,14 @@ def run_node(node_factory: Callable[[], Any], args: list[str] | None = None,
     except Exception as exc:  # RCLError: rcl refused the arguments
         print(f"error: {_init_error(exc)}", file=sys.stderr, flush=True)
         return 2
-    node = None
+    nodes: list = []
     status = 0
     try:
-        node = node_factory()
+        made = node_factory()
+        nodes = list(made) if isinstance(made, (list, tuple)) else [made]
         executor = executor_factory()
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         try:
             executor.spin()
         finally:
@@ -467,7 +511,7 @@ def run_node(node_factory: Callable[[], Any], args: list[str] | None = None,
         if rclpy.ok():
             raise
     finally:
-        if node is not None:
+        for node in nodes:
             close = getattr(node, "close", None)
             if close is not None:
                 close()

@@ -34,11 +34,12 @@ class BackgroundNode:
     """``node`` in a context of its own on ``domain_id``, spun in a daemon thread.
 
     ``signal_handlers=False`` leaves SIGINT to the caller (``aqm run`` turns it
-    into KeyboardInterrupt in its main thread).  Use :meth:`close` (or ``with``).
+    into KeyboardInterrupt in its main thread); ``args``: ROS arguments of the context
+    (``["--ros-args", "--disable-stdout-logs"]``).  Use :meth:`close` (or ``with``).
     """
 
     def __init__(self, name: str, domain_id: int, *, namespace: str = "", signal_handlers: bool = True,
-                 thread_name: str = "ros-spin") -> None:
+                 thread_name: str = "ros-spin", args: list[str] | None = None) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
@@ -46,7 +47,8 @@ class BackgroundNode:
         self._rclpy = rclpy
         self.context = rclpy.Context()
         options = SignalHandlerOptions.ALL if signal_handlers else SignalHandlerOptions.NO
-        rclpy.init(context=self.context, domain_id=int(domain_id), signal_handler_options=options)
+        rclpy.init(args=None if args is None else ["aqm", *args], context=self.context,
+                   domain_id=int(domain_id), signal_handler_options=options)
         self.node = rclpy.create_node(name, namespace=namespace or None, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

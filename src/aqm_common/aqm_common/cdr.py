@@ -1,0 +1,109 @@
+"""CDR bytes of the loop's messages, written and read with ``struct`` (pure Python).
+
+The loop publishes and takes a handful of fixed message types thousands of times
+a second, and rclpy's conversion between a Python message object and its C
+struct costs more than the middleware's send itself: publishing a
+``PointStamped`` object took 53 µs, its serialised bytes 34 µs; a telemetry
+``DiagnosticArray`` of 24 key/values 135 µs as an object; deserialising a
+``PointStamped`` 29 µs (docs/performance.md).  rclpy publishes serialised bytes
+as they are (``Publisher.publish(bytes)``) and raw subscriptions hand them over
+untouched, so these functions write and read the bytes directly.
+
+The format is what rmw_fastrtps sends for ROS 2 messages: the 4-byte
+encapsulation header (``00 01 00 00``: plain CDR, little endian; ``00 00``: big
+endian), then the fields in order, each primitive aligned to its size counted
+from the end of the header; a string is a uint32 length including its NUL, the
+UTF-8 bytes and the NUL; a sequence a uint32 count and its elements.  The
+padding bytes are zero here (rmw_fastrtps leaves whatever was in its buffer);
+readers ignore them.  ``test_cdr.py`` checks every encoder against rclpy's
+``deserialize_message`` and every decoder against ``serialize_message``.
+"""
+
+from __future__ import annotations
+
+import struct
+
+__all__ = ["ENCAPSULATION_LE", "point_stamped", "read_point_stamped", "clock", "diagnostic_array",
+           "CdrError"]
+
+#: plain CDR, little endian, no options
+ENCAPSULATION_LE = b"\x00\x01\x00\x00"
+
+_STAMP = struct.Struct("<iI")
+_U32 = struct.Struct("<I")
+_XYZ = struct.Struct("<3d")
+_PAD = (b"", b"\x00", b"\x00\x00", b"\x00\x00\x00", b"\x00\x00\x00\x00", b"\x00" * 5, b"\x00" * 6,
+        b"\x00" * 7)
+
+
+class CdrError(ValueError):
+    """Bytes that are not a message of the expected type in a form this module reads."""
+
+
+def _string(parts: list, offset: int, text: str) -> int:
+    """Append the CDR string ``text`` (at ``offset``, counted after the header); the new offset."""
+    pad = -offset & 3
+    data = text.encode()
+    parts.append(_PAD[pad] + _U32.pack(len(data) + 1) + data + b"\x00")
+    return offset + pad + 4 + len(data) + 1
+
+
+def point_stamped(sec: int, nanosec: int, frame_id: str, x: float, y: float, z: float) -> bytes:
+    """``geometry_msgs/msg/PointStamped`` (header stamp, frame_id, point x, y, z)."""
+    if not frame_id:
+        # stamp (8), length 1, the NUL and 3 bytes of padding: the doubles at 16
+        return (ENCAPSULATION_LE + _STAMP.pack(sec, nanosec) + b"\x01\x00\x00\x00\x00\x00\x00\x00"
+                + _XYZ.pack(x, y, z))
+    parts = [ENCAPSULATION_LE, _STAMP.pack(sec, nanosec)]
+    offset = _string(parts, 8, frame_id)
+    parts.append(_PAD[-offset & 7])
+    parts.append(_XYZ.pack(x, y, z))
+    return b"".join(parts)
+
+
+def clock(sec: int, nanosec: int) -> bytes:
+    """``rosgraph_msgs/msg/Clock``."""
+    return ENCAPSULATION_LE + _STAMP.pack(sec, nanosec)
+
+
+def read_point_stamped(data: bytes) -> tuple[int, int, float, float, float]:
+    """``(sec, nanosec, x, y, z)`` of a serialised ``PointStamped`` (the frame_id is skipped).
+
+    Raises :class:`CdrError` for bytes in another encapsulation (XCDR2, options) or
+    too short for the type.
+    """
+    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1) or data[2] or data[3]:
+        raise CdrError(f"not plain CDR (encapsulation {bytes(data[:4]).hex()})")
+    end = "<" if data[1] == 1 else ">"
+    try:
+        sec, nanosec, length = struct.unpack_from(end + "iII", data, 4)
+        offset = 12 + length          # after the string, counted after the header
+        offset += -offset & 7
+        x, y, z = struct.unpack_from(end + "3d", data, 4 + offset)
+    except struct.error as exc:
+        raise CdrError(f"too short for a PointStamped ({len(data)} bytes)") from exc
+    return sec, nanosec, x, y, z
+
+
+def diagnostic_array(sec: int, nanosec: int, frame_id: str, level: int, name: str, message: str,
+                     hardware_id: str, values) -> bytes:
+    """``diagnostic_msgs/msg/DiagnosticArray`` with one ``DiagnosticStatus``.
+
+    ``values``: (key, value) string pairs, the status's ``KeyValue`` list.
+    """
+    parts = [ENCAPSULATION_LE, _STAMP.pack(sec, nanosec)]
+    offset = _string(parts, 8, frame_id)
+    pad = -offset & 3
+    # one status; its level (a byte) follows the count directly
+    parts.append(_PAD[pad] + b"\x01\x00\x00\x00" + bytes((level,)))
+    offset += pad + 5
+    offset = _string(parts, offset, name)
+    offset = _string(parts, offset, message)
+    offset = _string(parts, offset, hardware_id)
+    pad = -offset & 3
+    parts.append(_PAD[pad] + _U32.pack(len(values)))
+    offset += pad + 4
+    for key, value in values:
+        offset = _string(parts, offset, key)
+        offset = _string(parts, offset, value)
+    return b"".join(parts)
