@@ -103,11 +103,15 @@ def loop_metrics(t, q, q0: float, *, q_init: float | None = None, p=None, utilis
         "transient_end": float(transient_end), "duration": float(t[-1] - t[0]), "samples": float(t.size),
         "window_samples": float(np.count_nonzero(after)),
     }
+    # (NaN where a series was not recorded: decimated telemetry)
     for name, series in (("utilisation", utilisation), ("mean_p", p), ("mark_rate", mark_rate)):
         if series is not None:
-            out[name] = float(np.mean(np.asarray(series, dtype=float)[after]))
+            s = np.asarray(series, dtype=float)[after]
+            s = s[np.isfinite(s)]
+            out[name] = float(np.mean(s)) if s.size else math.nan
     if drops is not None:
         d = np.asarray(drops, dtype=float)
+        d = d[np.isfinite(d)]
         out["drops"] = float(d[-1] - d[0]) if d.size else 0.0
     return out
 

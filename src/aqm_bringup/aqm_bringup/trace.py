@@ -75,8 +75,10 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
     """Read an ``aqm run`` recording into a :class:`Trace` (rows = recorded queue samples).
 
     When the plant's telemetry was recorded, the rows are the queue samples whose
-    stamp has telemetry, with the telemetry's q: messages of another publisher on
-    ``queue_length`` (strays) are not rows.
+    stamp has telemetry or an answer, with the telemetry's q where there is one:
+    messages of another publisher on ``queue_length`` (strays, which the controller
+    does not answer) are not rows.  With the telemetry decimated
+    (``telemetry_decimation``) the telemetry columns are NaN between its samples.
 
     ``namespace`` is the loop's (``/router1``: its topics and its ``/router1/clock``).
     ``Trace.designs`` holds every design the tuner published during the run, in order.
@@ -128,7 +130,7 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
                 designs.append((last_clock, design))
     rows = []
     for k in order:
-        if tel and k not in tel:
+        if tel and k not in tel and k not in marks:
             continue     # not a sample of the plant (another publisher on the topic: a stray)
         row = sample_row(k, tel.get(k, {}), marks.get(k, math.nan), state.get(k))
         # the plant's q (a stray with the stamp of one of its samples cannot replace it)

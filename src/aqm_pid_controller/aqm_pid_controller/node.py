@@ -45,9 +45,10 @@ from rclpy.node import Node
 
 from aqm_common.interfaces import (CONTROLLER_NODE, CONTROLLER_STATE_TOPIC, MARK_TOPIC, QUEUE_TOPIC,
                                    diagnostic_values)
+from aqm_common import cdr
 from aqm_common.publisher_gid import create_subscription_with_publisher_gid, publisher_gid_supported
-from aqm_common.ros import DiagnosticPublisher, NodeParameters, loop_qos, run_node, time_msg, time_ns
-from aqm_common.timeutil import ns_to_sec
+from aqm_common.ros import DiagnosticPublisher, NodeParameters, loop_qos, read_point_stamped, run_node
+from aqm_common.timeutil import ns_to_sec, ns_to_stamp
 
 from .params import SPECS, check
 from .registry import make_law
@@ -72,7 +73,6 @@ class ControllerNode(Node):
         qos = loop_qos()
         self._mark_pub = self.create_publisher(PointStamped, MARK_TOPIC, qos)
         self._state_pub = DiagnosticPublisher(self, CONTROLLER_STATE_TOPIC, CONTROLLER_NODE)
-        self._mark = PointStamped()
         self._clock = self.get_clock()
         #: node clock [ns] at the zero-stamped sample that began a run (None: none pending)
         self._zero_base_ns: int | None = None
@@ -83,8 +83,10 @@ class ControllerNode(Node):
             # the executor takes the telemetry first
             self._telemetry_sub = self.create_subscription(DiagnosticArray, topic,
                                                            self._on_telemetry, qos)
+        # the samples and answers as their CDR bytes (aqm_common.cdr: rclpy's message objects
+        # cost more than the sends themselves)
         self._sub = create_subscription_with_publisher_gid(self, PointStamped, QUEUE_TOPIC,
-                                                           self._on_queue, qos)
+                                                           self._on_queue, qos, raw=True)
         no_gid = publisher_gid_supported()
         if no_gid is not None:
             self.get_logger().warning(f"no publisher GID with the queue samples ({no_gid}): "
@@ -100,10 +102,9 @@ class ControllerNode(Node):
             f"state on {self._state_pub.topic}{takeover}")
 
     # ----------------------------------------------------------------- samples
-    def _on_queue(self, msg: PointStamped, info) -> None:
+    def _on_queue(self, data: bytes, info) -> None:
         received = time.perf_counter()
-        stamp = msg.header.stamp
-        stamp_ns = time_ns(stamp)
+        stamp_ns, q, sojourn, served = read_point_stamped(data)
         if stamp_ns == 0:
             t = self._zero_stamp_time()
         else:
@@ -111,13 +112,12 @@ class ControllerNode(Node):
             self._zero_base_ns = None
         sup = self.sup
         failsafe = sup.failsafe
-        point = msg.point
-        p = sup.answer(t, point.x, info.get("publication_sequence_number"),
-                       info.get("publisher_gid"), received, point.y, point.z)
+        p = sup.answer(t, q, info.get("publication_sequence_number"),
+                       info.get("publisher_gid"), received, sojourn, served)
         if p is None:     # another publisher's sample: counted, not answered
             self._warn_foreign(info.get("publisher_gid"), received)
             return
-        self._publish(stamp, p)
+        self._publish(stamp_ns, p)
         # everything below comes after the answer is out; the arrival on the node clock, unless
         # that clock has not started (sim time before the first /clock: 0), which would make
         # the first /clock look like a silence since t = 0 (a restarted controller entered the
@@ -168,11 +168,9 @@ class ControllerNode(Node):
             return 0.0
         return ns_to_sec(now_ns - self._zero_base_ns)
 
-    def _publish(self, stamp, p: float) -> None:
-        self._mark.header.stamp = stamp
-        self._mark.point.x = p
-        self._mark.point.y = self.law.marking
-        self._mark_pub.publish(self._mark)
+    def _publish(self, stamp_ns: int, p: float) -> None:
+        sec, nanosec = ns_to_stamp(stamp_ns)
+        self._mark_pub.publish(cdr.point_stamped(sec, nanosec, "", p, self.law.marking, 0.0))
 
     def _publish_state(self, stamp_ns: int) -> None:
         sup = self.sup
@@ -206,7 +204,7 @@ class ControllerNode(Node):
             self.get_logger().warning(
                 f"no valid queue sample for more than stale_timeout = {self.sup.stale_timeout!r} s:"
                 f" fail-safe ({self.law.values['failsafe']}), p = {p!r}")
-            self._publish(time_msg(now_ns), p)
+            self._publish(now_ns, p)
             self._publish_state(now_ns)
 
     # ----------------------------------------------------------------- parameters
@@ -218,7 +216,7 @@ class ControllerNode(Node):
             f"{k} = {v!r}" for k, v in changed.items()))
         if self.sup.failsafe and ("failsafe" in changed or "failsafe_p" in changed):
             # a new fail-safe value applies now, not only after the next stale period
-            self._publish(time_msg(self._clock.now().nanoseconds), self.sup.p)
+            self._publish(self._clock.now().nanoseconds, self.sup.p)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1,7 +1,7 @@
 """The ``aqm_plant`` node: ROS 2 wiring of :class:`PlantSimulator` and :class:`PlantProtocol`.
 
 Publishes, for every sample k (in this order): the telemetry ``~/telemetry``
-(DiagnosticArray), ``queue_length`` (PointStamped, x = q, stamp t_k) and then
+(DiagnosticArray; with every ``telemetry_decimation``-th sample), ``queue_length`` (PointStamped, x = q, stamp t_k) and then
 ``/clock`` = t_k (after the sample: the controller computes with the sample's
 stamp, so the clock is off the loop's critical path; the telemetry stays before
 the sample, where a controller starting while the loop runs takes over from
@@ -29,10 +29,12 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 
+from aqm_common import cdr
 from aqm_common.interfaces import MARK_TOPIC, PLANT_NODE, PLANT_TELEMETRY_TOPIC, QUEUE_TOPIC
 from aqm_common.params import ParameterError
-from aqm_common.ros import DiagnosticPublisher, NodeParameters, loop_qos, run_node, time_msg, time_ns
-from aqm_common.timeutil import ns_to_sec
+from aqm_common.ros import (DiagnosticPublisher, NodeParameters, end_of_run, loop_qos,
+                            read_point_stamped, run_node)
+from aqm_common.timeutil import ns_to_sec, ns_to_stamp
 
 from .params import PLANT_PARAMS, RUNTIME_PARAMS
 from .protocol import PlantProtocol
@@ -47,8 +49,9 @@ ACK_WAIT = 30.0
 class PlantNode(Node):
     """The plant node; see the module docstring."""
 
-    def __init__(self) -> None:
-        super().__init__(PLANT_NODE)
+    def __init__(self, **kwargs) -> None:
+        # kwargs: rclpy's Node options (context, cli_args, ...), for a composed stack
+        super().__init__(PLANT_NODE, **kwargs)
         self.sim: PlantSimulator | None = None
         self.params = NodeParameters(self, PLANT_PARAMS, check=self._check,
                                      apply=self._on_parameters)
@@ -57,10 +60,11 @@ class PlantNode(Node):
         qos = loop_qos()
         self._clock_pub = self.create_publisher(ClockMsg, "/clock", qos)
         self._telemetry = DiagnosticPublisher(self, PLANT_TELEMETRY_TOPIC, PLANT_NODE)
+        self._telemetry_every = v["telemetry_decimation"]
         self._q_pub = self.create_publisher(PointStamped, QUEUE_TOPIC, qos)
-        self._p_sub = self.create_subscription(PointStamped, MARK_TOPIC, self._on_mark, qos)
-        self._q_msg = PointStamped()
-        self._clock_msg = ClockMsg()
+        # the loop's messages as their CDR bytes (aqm_common.cdr: rclpy's message objects cost
+        # more than the sends themselves)
+        self._p_sub = self.create_subscription(PointStamped, MARK_TOPIC, self._on_mark, qos, raw=True)
         self.loop = PlantProtocol(
             self.sim, self, real_time_factor=v["real_time_factor"],
             lockstep_timeout=v["lockstep_timeout"], wait_for_controller=v["wait_for_controller"],
@@ -105,8 +109,9 @@ class PlantNode(Node):
             self.loop.set_paused(changed["paused"], time.monotonic())
 
     # -- inputs ----------------------------------------------------------------------
-    def _on_mark(self, msg: PointStamped) -> None:
-        self.loop.on_answer(time_ns(msg.header.stamp), msg.point.x, time.monotonic(), msg.point.y)
+    def _on_mark(self, data: bytes) -> None:
+        stamp_ns, p, marking, _z = read_point_stamped(data)
+        self.loop.on_answer(stamp_ns, p, time.monotonic(), marking)
 
     def _on_tick(self) -> None:
         self.loop.tick(time.monotonic())
@@ -117,31 +122,31 @@ class PlantNode(Node):
                 and self._p_sub.get_publisher_count() > 0)
 
     def publish_sample(self, t_ns: int, sample: dict[str, float]) -> None:
-        stamp = time_msg(t_ns)
-        self._telemetry.publish(t_ns, sample)
-        self._q_msg.header.stamp = stamp
-        self._q_msg.point.x = sample["q"]
-        # what PIE's estimators need (docs/interfaces.md); NaN from a model that has none
-        self._q_msg.point.y = sample.get("head_sojourn", math.nan)
-        self._q_msg.point.z = sample.get("served", math.nan)
-        self._q_pub.publish(self._q_msg)
+        sec, nanosec = ns_to_stamp(t_ns)
+        if (self.loop.samples - 1) % self._telemetry_every == 0:
+            self._telemetry.publish(t_ns, sample)
+        # point.y, point.z: what PIE's estimators need (docs/interfaces.md); NaN from a model
+        # that has none
+        self._q_pub.publish(cdr.point_stamped(sec, nanosec, "", sample["q"],
+                                              sample.get("head_sojourn", math.nan),
+                                              sample.get("served", math.nan)))
         # after the sample: what the controller answers does not depend on its clock
-        self._clock_msg.clock = stamp
-        self._clock_pub.publish(self._clock_msg)
+        self._clock_pub.publish(cdr.clock(sec, nanosec))
 
     def pause_by_itself(self) -> None:
         self.set_parameters_atomically([Parameter("paused", value=True),
                                         Parameter("pause_at", value=0.0)])
 
     def finish(self, summary: str) -> None:
-        """``duration`` reached: the summary, then shut down (exit status 0)."""
+        """``duration`` reached: the summary, then the end of the run (:func:`end_of_run`:
+        the process exits with status 0)."""
         self._timer.cancel()
         self.get_logger().info(summary)
         # let the last samples reach reliable subscribers before the process ends
         deadline = time.monotonic() + ACK_WAIT
         for pub in (self._q_pub, self._clock_pub, self._telemetry):
             pub.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
-        self.context.try_shutdown()
+        end_of_run(self)
 
     def log(self, level: str, text: str) -> None:
         # (two call sites: rclpy's logger keeps one severity per call site)

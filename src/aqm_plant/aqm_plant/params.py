@@ -150,6 +150,9 @@ PLANT_PARAMS: list[ParamSpec] = [
         "(0 = do not wait)", "s", **_NONNEG),
     _ro("duration", 0.0, "simulated time after which the plant stops (0 = run until stopped)", "s",
         **_TIME),
+    _ro("telemetry_decimation", 1, "publish ~/telemetry with every n-th sample, the first "
+        "included (1: every sample, recorded in full; the loop topics are never decimated)",
+        min=1, max=1_000_000),
     ParamSpec("paused", False, "hold simulated time: no sample is published and time does not "
               "advance until this is set false (at start-up: sample 0 waits for it; e.g. "
               "`aqm run` starts the plant paused until its recorder is connected)"),
