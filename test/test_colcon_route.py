@@ -21,7 +21,9 @@ from rosutil import Probe, start_node, wait_until
 ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 EXECUTABLES = [("aqm_plant", "aqm_plant"), ("aqm_pid_controller", "aqm_pid_controller"),
-               ("aqm_tuner", "aqm_tuner")]
+               ("aqm_tuner", "aqm_tuner"), ("aqm_bringup", "aqm_stack")]
+#: the nodes each executable brings up (aqm_stack: the three in one process)
+NODES = {"aqm_stack": ("aqm_plant", "aqm_pid_controller", "aqm_tuner")}
 
 
 @pytest.fixture(scope="module")
@@ -74,12 +76,13 @@ def test_executable_starts_from_the_overlay(overlay, ros_env, tmp_path, pkg, exe
     env = {**env, **{k: ros_env[k] for k in ("ROS_DOMAIN_ID", "ROS_LOG_DIR",
                                              "ROS_AUTOMATIC_DISCOVERY_RANGE")}}
     path = str(install / pkg / "lib" / pkg / exe)
-    params = {"duration": 0.0, "real_time_factor": 1.0} if pkg == "aqm_plant" else {}
+    params = {"duration": 0.0, "real_time_factor": 1.0} if exe in ("aqm_plant", "aqm_stack") else {}
+    nodes = NODES.get(exe, (exe,))
     with Probe(ros_env, "colcon_probe") as probe:
         proc = start_node(path, env, tmp_path, params=params)
         try:
-            seen = wait_until(lambda: exe in probe.node.get_node_names(), 30)
-            assert seen, f"{exe} did not appear in the ROS graph:\n{proc.output()}"
+            seen = wait_until(lambda: set(nodes) <= set(probe.node.get_node_names()), 30)
+            assert seen, f"{exe}: {nodes} did not appear in the ROS graph:\n{proc.output()}"
             assert proc.alive(), proc.output()
         finally:
             rc = proc.stop()

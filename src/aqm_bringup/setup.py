@@ -28,6 +28,8 @@ setup(
     entry_points={
         'console_scripts': [
             'aqm = aqm_bringup.cli:main',
+            # the three nodes in one process on one executor (aqm_bringup/stack.py)
+            'aqm_stack = aqm_bringup.stack:main',
         ],
     },
 )

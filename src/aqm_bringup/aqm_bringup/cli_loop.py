@@ -68,6 +68,8 @@ RUN_PARAMETER_FLAGS = {
 }
 #: the retune event's values: flag -> the tuner's parameter
 RETUNE_FLAGS = {"--N": "N", "--C": "C", "--Tp": "Tp"}
+#: most loops of ``aqm run --loops K`` (three processes each without --single-process)
+MAX_LOOPS = 32
 
 
 def _dest(flag: str) -> str:
@@ -110,6 +112,13 @@ def add_arguments(p: argparse.ArgumentParser, verb: str) -> None:
                             "when possible, so DDS traffic never leaves the machine)")
         p.add_argument("--no-compare", action="store_true",
                        help="skip the in-process reference simulation after a lockstep run")
+        p.add_argument("--single-process", action="store_true",
+                       help="run the three nodes in this process on one executor (as aqm_stack does) "
+                            "instead of three processes: the same topics and trajectory, a faster "
+                            "start-up and loop (docs/performance.md)")
+        p.add_argument("--loops", metavar="K",
+                       help=f"K loops side by side, in the namespaces /router1 .. /routerK (1 to "
+                            f"{MAX_LOOPS}; default 1, no namespace), one recording of all their topics")
 
 
 def _overrides(args) -> list[tuple[str, str]]:
@@ -184,6 +193,18 @@ def _transient(args, config) -> float | None:
         raise ParameterError(f"--transient = {shown(args.transient)} s is out of range: must be in "
                              f"[0, {duration - config.plant['sample_period']:g}) s, so that the window "
                              f"holds two samples of the run (duration = {duration:g} s)")
+    return value
+
+
+def _loops(args) -> int:
+    """``--loops K``: an integer in [1, MAX_LOOPS] (1 when not given)."""
+    raw = getattr(args, "loops", None)
+    if raw is None:
+        return 1
+    value = _number("--loops", raw)
+    if not isinstance(value, int) or not 1 <= value <= MAX_LOOPS:
+        raise ParameterError(f"--loops = {shown(raw)} is out of range: must be an integer in "
+                             f"[1, {MAX_LOOPS}]")
     return value
 
 
@@ -480,6 +501,7 @@ def _run(args) -> int:
 
     # every check before anything starts (and before the re-exec below, which repeats them)
     config, retunes = _load(args, "run")
+    loops = _loops(args)
     _ensure_packet_plant(config)
     domain = _domain_id(args)
     out = _make_out_dir(_out_dir(args, "run").resolve())
@@ -489,17 +511,16 @@ def _run(args) -> int:
         # re-executed run chose a new results/run-<time> and left this one empty)
         argv = list(args.argv) if args.out else [*args.argv, "--out", str(out)]
         reexec_in_private_netns([sys.executable, "-m", "aqm_bringup.cli", *argv])
-    return _start_run(args, config, retunes, domain, out)
+    return _start_run(args, config, retunes, domain, out, loops)
 
 
-def _start_run(args, config, retunes, domain: int, out: Path) -> int:
+def _start_run(args, config, retunes, domain: int, out: Path, loops: int = 1) -> int:
     """Start the stack (the inputs are checked), record, report."""
     from aqm_common.rosenv import ros_environment
 
-    from .orchestrate import RunFailed, StackRun, retune_event
+    from .orchestrate import RunFailed, Session, StackRun, retune_event, run_loops
 
     _say_unconfigured(config)
-    events = [retune_event(at, values) for at, values in retunes]
     duration = float(config.plant["duration"])
     log_dir = Path(tempfile.mkdtemp(prefix="ros_logs.", dir=out))
     env = ros_environment(domain, str(log_dir))
@@ -507,20 +528,36 @@ def _start_run(args, config, retunes, domain: int, out: Path) -> int:
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     for line in _header(config, "run"):
         say(line)
+    single = bool(getattr(args, "single_process", False))
     say(f"   ROS_DOMAIN_ID={domain}, discovery LOCALHOST"
-        + (", private network namespace" if os.environ.get("AQM_PRIVATE_NETNS") == "1" else ""))
-    stack = StackRun(config.path, out, env, overrides=config.overrides, events=events,
-                     duration=duration, sample_period=config.plant["sample_period"],
-                     lockstep=config.plant["real_time_factor"] == 0, log=say)
+        + (", private network namespace" if os.environ.get("AQM_PRIVATE_NETNS") == "1" else "")
+        + (", the three nodes in this process" if single else "")
+        + (f", {loops} loops /router1 .. /router{loops}" if loops > 1 else ""))
+    namespaces = [f"/router{i + 1}" for i in range(loops)] if loops > 1 else [""]
+    kw = dict(overrides=config.overrides, duration=duration, sample_period=config.plant["sample_period"],
+              lockstep=config.plant["real_time_factor"] == 0, log=say, single_process=single)
+    session = None
     try:
-        outcome = stack.run()
+        if loops > 1:
+            session = Session(env, out / "run.mcap", namespaces, single_process=single)
+        stacks = [StackRun(config.path, out, env, namespace=ns, session=session,
+                           events=[retune_event(at, values) for at, values in retunes], **kw)
+                  for ns in namespaces]
+        outcomes = run_loops(stacks) if loops > 1 else [stacks[0].run()]
     except RunFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
+        if session is not None:
+            session.close()
         return 1
     except KeyboardInterrupt:
-        print("interrupted: every node stopped, recording closed at " + str(stack.mcap), file=sys.stderr)
+        if session is not None:
+            session.close()
+        print("interrupted: every node stopped, recording closed at " + str(out / "run.mcap"),
+              file=sys.stderr)
         return 130
-    return _after_run(args, config, outcome, out, events, retunes)
+    if loops > 1:
+        return _after_loops(args, config, outcomes, namespaces, out, retunes)
+    return _after_run(args, config, outcomes[0], out, stacks[0].events, retunes)
 
 
 def _after_run(args, config, outcome, out: Path, events, retunes) -> int:
@@ -559,7 +596,9 @@ def _after_run(args, config, outcome, out: Path, events, retunes) -> int:
                       f"over {n} samples" + ("" if same_len else
                                              f" (lengths differ: {len(trace)} vs {len(ref.trace)})")))
     extra += _paper_rows(config, design)
-    outputs = {"recording": outcome.mcap, "logs": out / "logs"}
+    # (a single-process run's nodes log into one file of ROS_LOG_DIR)
+    outputs = {"recording": outcome.mcap,
+               "logs": out / "logs" if (out / "logs").is_dir() else next(iter(outcome.logs.values()))}
     if not args.no_plot:
         for i, path in enumerate(plot_loop(trace, q_ref, out / "loop.png",
                                            title=f"aqm run: {config.path.name}", events=_marks(events))):
@@ -570,6 +609,75 @@ def _after_run(args, config, outcome, out: Path, events, retunes) -> int:
                         "window": extra[0][1], "events": ev_json, "counts": outcome.counts}, indent=1))
     outputs["summary"] = out / "summary.json"
     _report(config, q_ref, designs, metrics, extra, outputs, args.json, ev_json)
+    return 0
+
+
+def _after_loops(args, config, outcomes, namespaces, out: Path, retunes) -> int:
+    """The report of ``aqm run --loops K``: one row per loop (its recording complete, its
+    trajectory against the in-process loop), the first loop's design; ``summary.json``."""
+    import numpy as np
+
+    from .loop_figures import plot_loop
+    from .trace import trace_from_mcap
+
+    mcap = outcomes[0].mcap
+    sample_period = config.plant["sample_period"]
+    expected = int(round(config.plant["duration"] / sample_period))
+    lockstep = config.plant["real_time_factor"] == 0
+    ref = None
+    if lockstep and not args.no_compare:
+        from .closed_loop import simulate
+
+        ref = simulate(config, retunes=retunes).trace
+    rows, docs, traces = [], [], {}
+    for ns, outcome in zip(namespaces, outcomes):
+        trace = traces[ns] = trace_from_mcap(mcap, namespace=ns)
+        answers = outcome.counts.get(f"{ns}/mark_probability", 0)
+        diff = math.nan
+        if ref is not None and len(trace):
+            n = min(len(ref), len(trace))
+            diff = float(np.max(np.abs(ref["q"][:n] - trace["q"][:n])))
+        q_ref = _q_ref(trace, config, tuned=True) if len(trace) >= 2 else math.nan
+        metrics = _metrics(trace, q_ref) if len(trace) >= 2 else {}
+        docs.append({"namespace": ns, "samples_recorded": len(trace), "answers_recorded": answers,
+                     "expected": expected, "messages": sum(outcome.counts.values()),
+                     "max_abs_dq_vs_simulate": diff, "q_ref": q_ref, "metrics": metrics,
+                     "designs": _designs(trace) if len(trace) >= 2 else []})
+        rows.append((ns, len(trace), answers, sum(outcome.counts.values()), fmt(diff),
+                     fmt(metrics.get("settling_time")), fmt(metrics.get("q_p5")), fmt(metrics.get("q_p95"))))
+    wall = max(o.wall_seconds for o in outcomes)
+    outputs = {"recording": mcap,
+               "logs": out / "logs" if (out / "logs").is_dir() else next(iter(outcomes[0].logs.values())),
+               "summary": out / "summary.json"}
+    first = traces[namespaces[0]]
+    if not args.no_plot and len(first) >= 2:
+        for i, path in enumerate(plot_loop(first, docs[0]["q_ref"], out / "loop.png",
+                                           title=f"aqm run --loops {len(namespaces)}: {namespaces[0]}")):
+            outputs["plot" if i == 0 else "network"] = path
+    design = docs[0]["designs"][0]["design"] if docs[0]["designs"] else None
+    summary = {"config": str(config.path), "design": design, "loops": docs, "wall_seconds": wall,
+               "outputs": {k: str(v) for k, v in outputs.items()}}
+    with open(out / "summary.json", "w") as fh:
+        fh.write(dumps(summary, indent=1))
+    complete = all(d["samples_recorded"] == expected and d["answers_recorded"] == expected for d in docs)
+    summary["complete"] = complete
+    if args.json:
+        print(dumps(summary))
+    else:
+        if design is not None:
+            from aqm_tuner.report import design_table
+
+            print(f"\n== tuning of {namespaces[0]} (every loop runs the same config)")
+            print(design_table(design))
+        print(f"\n== {len(namespaces)} loops, {wall:.1f} s wall; samples expected per loop: {expected}"
+              + ("" if ref is None else "; max |q_ROS - q_sim| against one in-process run"))
+        print(table(rows, header=("loop", "samples", "answers", "messages", "max |dq| vs simulate",
+                                  "settling [s]", "q p5", "q p95")))
+        if not complete:
+            print("   (a loop's recording holds fewer samples or answers than expected)")
+        print("\n== outputs")
+        for k, v in outputs.items():
+            print(f"   {k:<10} {v}")
     return 0
 
 

@@ -1,20 +1,29 @@
-"""Run the three nodes as processes, record every topic, apply mid-run events.
+"""Run the three nodes, record every topic, apply mid-run events.
 
 This is the engine of ``aqm run`` (no launch files: each node is started
-through its entry point with ``--ros-args --params-file <config>``).  The
-sequence is what makes a lockstep run reproducible:
+through its entry point with ``--ros-args --params-file <config>``, or, with
+``single_process``, made in this process with the same arguments:
+:mod:`aqm_bringup.stack`).  The sequence is what makes a lockstep run
+reproducible:
 
-1. an in-process rclpy node starts the MCAP recorder (the loop topics are
-   subscribed before any node publishes, so nothing is missed);
-2. the controller, the tuner and the plant (paused) start at once, so that their
-   start-ups (imports, rclpy, discovery) overlap with the tuner's first design; the
-   run waits until the tuner's latched result says its design has been pushed to
-   the controller;
+1. the controller, the tuner and the plant (paused: it publishes nothing until
+   released) start at once, so that their start-ups (imports, rclpy,
+   discovery) overlap with the tuner's first design and with this process's
+   own ROS set-up: a :class:`Session`, an rclpy node of its own and the MCAP
+   recorder (it subscribes the loop topics before the plant is released, so
+   nothing is missed; in a single process the nodes live in its context, one
+   DDS participant, spun by one :class:`aqm_common.executor.LoopExecutor`);
+2. the run waits until the tuner's latched result says its design has been
+   pushed to the controller;
 3. once the recorder is connected to the plant's topics, the plant is released
    (``paused`` = false); in lockstep it waits for the controller, then runs
-   sample by sample; when its ``duration`` is reached it exits with status 0;
+   sample by sample; when its ``duration`` is reached it ends (its process exits
+   with status 0);
 4. the other nodes are stopped with SIGINT (as Ctrl-C would), the recording is
    closed.
+
+Several loops (:func:`run_loops`, ``aqm run --loops K``) run side by side, each
+in its namespace, with one session and one recording of all their topics.
 
 Mid-run events (:class:`Event`) run when the plant's simulated time reaches
 their time: :func:`retune_event` sets N, C, Tp on the tuner through its standard
@@ -33,10 +42,11 @@ pause: the point is to see the plant go on without its controller.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -46,9 +56,10 @@ from aqm_common.interfaces import (CONTROLLER_NODE, CONTROLLER_STATE_TOPIC, MARK
 
 from .processes import NodeProcess, start_node
 
-#: [s] after the recorder is matched with every loop publisher, before the plant is
-#: released: DDS endpoint discovery matches the two sides of a topic independently
-#: (the controller's first states were lost once in a fresh-clone test run without it)
+#: [s] after the recorder is matched with every loop publisher of another process, before
+#: the plant is released: DDS endpoint discovery matches the two sides of a topic
+#: independently (the controller's first states were lost once in a fresh-clone test run
+#: without it); within one participant (single process) both sides match at once
 WRITER_MATCH_GRACE = 0.3
 
 
@@ -108,8 +119,161 @@ def _tail(path: Path, lines: int = 15) -> str:
     return "\n".join("    " + line for line in text[-lines:])
 
 
+def loop_topics(namespace: str = "") -> dict[str, tuple[str, Any]]:
+    """The topics of one loop the recorder subscribes before the plant is released:
+    {name: (type, QoS)} (the loop topics, telemetry, state and clock; the tuner's result
+    is latched)."""
+    from aqm_common.ros import latched_qos, loop_qos
+
+    point, diag = "geometry_msgs/msg/PointStamped", "diagnostic_msgs/msg/DiagnosticArray"
+    return {
+        resolve_topic(QUEUE_TOPIC, PLANT_NODE, namespace): (point, loop_qos()),
+        resolve_topic(MARK_TOPIC, CONTROLLER_NODE, namespace): (point, loop_qos()),
+        resolve_topic(PLANT_TELEMETRY_TOPIC, PLANT_NODE, namespace): (diag, loop_qos()),
+        resolve_topic(CONTROLLER_STATE_TOPIC, CONTROLLER_NODE, namespace): (diag, loop_qos()),
+        # the plant offers its clock reliable, like the loop topics: recorded without loss
+        clock_topic(namespace): ("rosgraph_msgs/msg/Clock", loop_qos()),
+        resolve_topic(TUNING_RESULT_TOPIC, TUNER_NODE, namespace): (diag, latched_qos()),
+    }
+
+
+class Session:
+    """``aqm run``'s own ROS side, shared by the loops of a run: an rclpy node in a context
+    of its own (:class:`aqm_common.rosclient.BackgroundNode`: parameter calls, the tuners'
+    results) and the MCAP recorder of every loop's topics.
+
+    ``single_process``: the stack's nodes live in this context too (one participant), spun
+    by :attr:`executor` (a :class:`~aqm_common.executor.LoopExecutor`) in a thread of its
+    own; their log lines go to the log file in ``ROS_LOG_DIR`` instead of this process's
+    console (rcl's ``--disable-stdout-logs``).
+    """
+
+    def __init__(self, env: Mapping[str, str], mcap: Path, namespaces: Sequence[str], *,
+                 single_process: bool = False) -> None:
+        from aqm_common.rosclient import BackgroundNode
+        from .recorder import McapRecorder
+
+        ns = namespaces[0] if len(namespaces) == 1 else ""
+        self.single_process = single_process
+        self.log_dir = Path(env.get("ROS_LOG_DIR", "."))
+        # no rclpy signal handlers: Ctrl-C must reach our main thread as KeyboardInterrupt
+        self.ros = BackgroundNode("aqm_run", int(env["ROS_DOMAIN_ID"]), namespace=ns,
+                                  signal_handlers=False, thread_name="aqm-run-spin",
+                                  args=["--ros-args", "--disable-stdout-logs"] if single_process
+                                  else None)
+        known = {}
+        for n in namespaces:
+            known.update(loop_topics(n))
+        # in a namespace the recording holds that loop's topics only (another loop on the
+        # same domain is not this run's)
+        self.recorder = McapRecorder(self.ros.context, mcap, namespaces=list(namespaces),
+                                     known=known)
+        self.executor = None
+        self._spin_error: BaseException | None = None
+        self._finished: set = set()
+        if single_process:
+            from aqm_common.executor import LoopExecutor
+            from aqm_common.ros import set_end_of_run
+
+            self.executor = LoopExecutor(context=self.ros.context)
+            set_end_of_run(self.ros.context, lambda node: self._finished.add(node))
+            self._thread = threading.Thread(target=self._spin, name="aqm-stack", daemon=True)
+            self._thread.start()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:  # reported by the run (a node's callback failed)
+            if self.ros.context.ok():
+                self._spin_error = exc
+
+    @property
+    def context(self):
+        return self.ros.context
+
+    def finished(self, node) -> bool:
+        """Single process: ``node`` called :func:`aqm_common.ros.end_of_run`."""
+        return node in self._finished
+
+    @property
+    def spin_error(self) -> BaseException | None:
+        """Single process: what ended the stack's executor (None while it runs)."""
+        return self._spin_error
+
+    def node_log(self) -> Path:
+        """Single process: the log file rcl writes the nodes' lines to."""
+        logs = sorted(self.log_dir.glob("*.log"), key=lambda p: p.stat().st_mtime)
+        return logs[-1] if logs else self.log_dir / "(no log)"
+
+    def close(self) -> None:
+        """Stop the stack's executor (if any), close the recording, destroy the node."""
+        if self.executor is not None:
+            self.executor.shutdown(timeout_sec=5.0)
+        self.recorder.close()   # takes what is still queued first
+        self.ros.close()
+
+
+class InProcessNode:
+    """A node of a single-process run, with :class:`NodeProcess`'s interface."""
+
+    def __init__(self, name: str, node, session: Session) -> None:
+        self.name = name
+        self.node = node
+        self.session = session
+        self.returncode: int | None = None
+        session.executor.add_node(node)
+
+    @property
+    def proc(self) -> "InProcessNode":
+        return self
+
+    @property
+    def pid(self) -> int:
+        return os.getpid()
+
+    @property
+    def log_path(self) -> Path:
+        return self.session.node_log()
+
+    def poll(self) -> int | None:
+        """None while it runs; 0 once it ended its run (the plant); 1 if the stack's
+        executor failed."""
+        if self.returncode is not None:
+            return self.returncode
+        if self.session.spin_error is not None:
+            return 1
+        return 0 if self.session.finished(self.node) else None
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int:
+        """Take the node off the executor and destroy it (what SIGINT does to its process)."""
+        if self.returncode is None:
+            code = self.poll()
+            self.returncode = 1 if code == 1 else 0
+            executor = self.session.executor
+            if executor is not None:
+                executor.remove_node(self.node)
+            close = getattr(self.node, "close", None)
+            if close is not None:
+                close()
+            self.node.destroy_node()
+        return self.returncode
+
+    def kill(self) -> None:
+        raise RunFailed(f"{self.name} runs in this process (--single-process): it cannot be "
+                        "killed and restarted on its own")
+
+
 class StackRun:
-    """One run of the stack; use :meth:`run` (or the steps) from the main thread."""
+    """One loop of the stack; use :meth:`run` (or :func:`run_loops`) from the main thread.
+
+    ``single_process``: the three nodes in this process, on one executor, instead of
+    three processes.  ``session``: the :class:`Session` of a run of several loops (by
+    default the run makes its own, for its namespace only).
+    """
 
     def __init__(self, config_path: Path, out_dir: Path, env: Mapping[str, str], *,
                  overrides: Mapping[str, Mapping[str, Any]] | None = None,
@@ -117,7 +281,8 @@ class StackRun:
                  lockstep: bool = True, namespace: str = "",
                  prefixes: Mapping[str, Sequence[str]] | None = None,
                  startup_timeout: float = 60.0, stall_timeout: float = 30.0,
-                 log: Callable[[str], None] = print, progress_period: float = 2.0) -> None:
+                 log: Callable[[str], None] = print, progress_period: float = 2.0,
+                 single_process: bool = False, session: "Session | None" = None) -> None:
         self.config_path = Path(config_path)
         self.out_dir = Path(out_dir)
         self.env = dict(env)
@@ -131,12 +296,18 @@ class StackRun:
         self.namespace = "/" + namespace.strip("/") if namespace.strip("/") else ""
         #: per node, a command the node is started under (e.g. ``ip netns exec host2``)
         self.prefixes = {k: list(v) for k, v in (prefixes or {}).items()}
+        if single_process and self.prefixes:
+            raise ValueError("prefixes (a node under a command) need a process per node, "
+                             "not single_process")
+        self.single_process = single_process
         self.startup_timeout = startup_timeout
         self.stall_timeout = stall_timeout
         self.log = log
         self.progress_period = progress_period
-        self.procs: dict[str, NodeProcess] = {}
-        self.mcap = self.out_dir / "run.mcap"
+        self.procs: dict[str, NodeProcess | InProcessNode] = {}
+        self.session = session
+        self._own_session = session is None
+        self.mcap = self.out_dir / "run.mcap" if session is None else session.recorder.path
         self._t_sim = 0.0
         self._last_progress_wall = 0.0
         self._tuner_pushed = threading.Event()
@@ -144,42 +315,38 @@ class StackRun:
         self._latest_q = math.nan
         self._latest_p = math.nan
         self._started = time.monotonic()
+        self._pending: list[Event] = []
+        self._last_change = (0.0, 0.0)
+        self._subscription = None
 
     # ----------------------------------------------------------- ROS side
     def _fq(self, node: str) -> str:
         """The fully qualified name of ``node`` in this run's namespace."""
         return f"{self.namespace}/{node}"
 
-    def _start_ros(self) -> None:
-        from aqm_common.ros import latched_qos, loop_qos
-        from aqm_common.rosclient import BackgroundNode
-        from .recorder import McapRecorder
+    @property
+    def ros(self):
+        return self.session.ros
 
-        # no rclpy signal handlers: Ctrl-C must reach our main thread as KeyboardInterrupt
-        self.ros = BackgroundNode("aqm_run", int(self.env["ROS_DOMAIN_ID"]), namespace=self.namespace,
-                                  signal_handlers=False, thread_name="aqm-run-spin")
-        point, diag = "geometry_msgs/msg/PointStamped", "diagnostic_msgs/msg/DiagnosticArray"
-        ns = self.namespace
-        self._telemetry_topic = resolve_topic(PLANT_TELEMETRY_TOPIC, PLANT_NODE, ns)
-        result_topic = resolve_topic(TUNING_RESULT_TOPIC, TUNER_NODE, ns)
-        loop = {
-            resolve_topic(QUEUE_TOPIC, PLANT_NODE, ns): (point, loop_qos()),
-            resolve_topic(MARK_TOPIC, CONTROLLER_NODE, ns): (point, loop_qos()),
-            self._telemetry_topic: (diag, loop_qos()),
-            resolve_topic(CONTROLLER_STATE_TOPIC, CONTROLLER_NODE, ns): (diag, loop_qos()),
-            # the plant offers its clock reliable, like the loop topics: recorded without loss
-            clock_topic(ns): ("rosgraph_msgs/msg/Clock", loop_qos()),
-        }
-        self._loop_topics = list(loop)
-        self._sample_topic, self._answer_topic = self._loop_topics[:2]
-        # in a namespace the recording holds that loop's topics only (another loop on the
-        # same domain is not this run's)
-        self.recorder = McapRecorder(self.ros.context, self.mcap, namespace=ns,
-                                     known={**loop, result_topic: (diag, latched_qos())})
+    @property
+    def recorder(self):
+        return self.session.recorder
+
+    def _start_ros(self) -> None:
+        from aqm_common.ros import latched_qos
         from diagnostic_msgs.msg import DiagnosticArray
 
+        if self.session is None:
+            self.session = Session(self.env, self.mcap, [self.namespace],
+                                   single_process=self.single_process)
+        ns = self.namespace
+        topics = list(loop_topics(ns))
+        self._loop_topics = topics[:5]
+        self._sample_topic, self._answer_topic, self._telemetry_topic = topics[:3]
         self._diagnostic_type = DiagnosticArray
-        self.ros.node.create_subscription(DiagnosticArray, result_topic, self._on_result, latched_qos())
+        self._subscription = self.ros.node.create_subscription(
+            DiagnosticArray, resolve_topic(TUNING_RESULT_TOPIC, TUNER_NODE, ns), self._on_result,
+            latched_qos())
 
     def _on_result(self, msg) -> None:
         v = diagnostic_values(msg)
@@ -222,12 +389,25 @@ class StackRun:
         return "accepted" if res.successful else f"refused: {res.reason}"
 
     # ------------------------------------------------------------ processes
-    def start_process(self, node: str, **extra: Any) -> None:
-        """Start ``node`` through its entry point (named like the node) with the config file."""
-        logs = self.out_dir / "logs"
-        logs.mkdir(parents=True, exist_ok=True)
+    def _node_arguments(self, node: str, extra: Mapping[str, Any]):
         params = {**self.overrides.get(node, {}), **extra}
         remaps = {"__ns": self.namespace, "/clock": "clock"} if self.namespace else None
+        return params, remaps
+
+    def start_process(self, node: str, **extra: Any) -> None:
+        """Start ``node`` through its entry point (named like the node) with the config file
+        (single process: make it in this process with the same arguments)."""
+        params, remaps = self._node_arguments(node, extra)
+        if self.single_process:
+            from .stack import make_node
+
+            made = make_node(node, self.session.context, params=params,
+                             params_files=[str(self.config_path)], remaps=remaps)
+            self.procs[node] = InProcessNode(node, made, self.session)
+            self.log(f"made {node} in this process")
+            return
+        logs = self.out_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
         self.procs[node] = start_node(node, self.env, logs, params=params,
                                       params_files=[str(self.config_path)], name=node,
                                       remaps=remaps, prefix=self.prefixes.get(node, ()))
@@ -237,6 +417,9 @@ class StackRun:
         for name, proc in self.procs.items():
             rc = proc.proc.poll()
             if rc is not None and not (name in allow_exit and rc == 0):
+                if self.single_process:
+                    raise RunFailed(f"{name} failed in this process ({self.session.spin_error!r}); "
+                                    f"end of {proc.log_path}:\n{_tail(proc.log_path)}")
                 raise RunFailed(f"{name} exited with status {rc} before the run ended; "
                                 f"end of {proc.log_path}:\n{_tail(proc.log_path)}")
 
@@ -248,37 +431,37 @@ class StackRun:
         self._last_progress_wall = now
         frac = min(1.0, self._t_sim / self.duration) if self.duration > 0 else 0.0
         bar = "#" * int(24 * frac)
-        self.log(f"  [{bar:<24}] t = {self._t_sim:7.2f} / {self.duration:g} s   "
+        self.log(f"  [{bar:<24}] {self.namespace + ' ' if self.namespace else ''}t = "
+                 f"{self._t_sim:7.2f} / {self.duration:g} s   "
                  f"q = {self._latest_q:7.2f} packets   p = {self._latest_p:.4f}   "
                  f"wall {now - self._started:5.1f} s")
 
-    def run(self) -> RunOutcome:
+    # ------------------------------------------------------------- the run, step by step
+    def start(self) -> None:
+        """Start the nodes and this process's ROS side (see the module docstring, 1)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        main = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
-        try:
+        if self.single_process:
+            # the nodes live in the session's context: it comes first
             self._start_ros()
-            self.start_process(CONTROLLER_NODE)
-            self.start_process(TUNER_NODE)
-            # paused: it publishes nothing until released, so it can start with the others
-            self.start_process(PLANT_NODE, paused=True, pause_at=self._next_pause_at(self.events))
-            self.log("waiting for the tuner's first design to reach the controller ...")
-            deadline = time.monotonic() + self.startup_timeout
-            while not self._tuner_pushed.wait(0.1):
-                self._check_alive()
-                if time.monotonic() > deadline:
-                    raise RunFailed(f"the tuner did not push a design within {self.startup_timeout:.0f} s; "
-                                    f"end of its log:\n{_tail(self.procs[TUNER_NODE].log_path)}")
-            self.log("design pushed; releasing the plant")
-            self._release_plant()
-            self._loop()
-            return self._finish()
-        finally:
-            if main:
-                signal.signal(signal.SIGTERM, previous)
-            self.stop()
+        plant_args = {"paused": True, "pause_at": self._next_pause_at(self.events)}
+        for node in (CONTROLLER_NODE, TUNER_NODE, PLANT_NODE):
+            # the plant paused: it publishes nothing until released, so it can start with the others
+            self.start_process(node, **(plant_args if node == PLANT_NODE else {}))
+        if not self.single_process:
+            self._start_ros()
 
-    def _release_plant(self) -> None:
+    def wait_for_design(self) -> None:
+        """Until the tuner's latched result says its first design was pushed."""
+        self.log("waiting for the tuner's first design to reach the controller ...")
+        deadline = time.monotonic() + self.startup_timeout
+        while not self._tuner_pushed.wait(0.05):
+            self._check_alive()
+            if time.monotonic() > deadline:
+                raise RunFailed(f"the tuner did not push a design within {self.startup_timeout:.0f} s; "
+                                f"end of its log:\n{_tail(self.procs[TUNER_NODE].log_path)}")
+        self.log("design pushed; releasing the plant")
+
+    def release(self) -> None:
         """Unpause the plant once the recorder is matched with every loop publisher.
 
         DDS discovery between two processes can take seconds on a loaded machine;
@@ -292,14 +475,58 @@ class StackRun:
                 missing = [t for t in self._loop_topics if self.recorder.publisher_count(t) < 1]
                 raise RunFailed(f"the recorder did not connect to {', '.join(missing)} within "
                                 f"{self.startup_timeout:.0f} s")
-            time.sleep(0.02)
-        # the recorder sees a publisher (reader-side match) before that publisher's writer
-        # has matched the recorder's reader; what it sends until then is not delivered to
-        # the recorder (volatile QoS), so the writers get a moment to catch up
-        time.sleep(WRITER_MATCH_GRACE)
+            time.sleep(0.01)
+        if not self.single_process:
+            # the recorder sees a publisher (reader-side match) before that publisher's writer
+            # has matched the recorder's reader; what it sends until then is not delivered to
+            # the recorder (volatile QoS), so the writers get a moment to catch up
+            time.sleep(WRITER_MATCH_GRACE)
         outcome = self.set_parameters(PLANT_NODE, {"paused": False})
         if outcome != "accepted":
             raise RunFailed(f"could not start the plant: {outcome}")
+        self._pending = list(self.events)
+        self._last_change = (self._t_sim, time.monotonic())
+
+    def step(self) -> bool:
+        """One look at the running loop (events, liveness, progress); False once the plant ended."""
+        plant = self.procs[PLANT_NODE]   # looked up each time: an event may restart it
+        if plant.proc.poll() is not None:
+            self._poll_telemetry()
+            self._progress(force=True)
+            rc = self.procs[PLANT_NODE].proc.poll()
+            if rc != 0:
+                raise RunFailed(f"{PLANT_NODE} exited with status {rc}; end of its log:\n"
+                                f"{_tail(plant.log_path)}")
+            return False
+        self._poll_telemetry()
+        self._check_alive(allow_exit=(PLANT_NODE,))
+        pending = self._pending
+        while pending and self._due(pending[0]):
+            self._apply(pending.pop(0), pending)
+            self._last_change = (self._t_sim, time.monotonic())
+        last_t, last_change = self._last_change
+        if self._t_sim != last_t:
+            self._last_change = (self._t_sim, time.monotonic())
+        elif time.monotonic() - last_change > self.stall_timeout:
+            raise RunFailed(f"simulated time stuck at {self._t_sim:.2f} s for {self.stall_timeout:.0f} s; "
+                            f"end of the plant's log:\n{_tail(plant.log_path)}")
+        self._progress()
+        return True
+
+    def run(self) -> RunOutcome:
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
+        try:
+            self.start()
+            self.wait_for_design()
+            self.release()
+            while self.step():
+                time.sleep(0.05)
+            return self.finish()
+        finally:
+            if main:
+                signal.signal(signal.SIGTERM, previous)
+            self.stop()
 
     def _next_pause_at(self, pending: list[Event]) -> float:
         """The plant's ``pause_at`` for the next pausing event (0: none)."""
@@ -332,30 +559,6 @@ class StackRun:
             if resumed != "accepted":
                 raise RunFailed(f"could not resume the plant after {ev.label}: {resumed}")
 
-    def _loop(self) -> None:
-        pending = list(self.events)
-        last_t, last_change = self._t_sim, time.monotonic()
-        # the plant's process is looked up each time: an event may restart it
-        while self.procs[PLANT_NODE].proc.poll() is None:
-            time.sleep(0.05)
-            self._poll_telemetry()
-            self._check_alive(allow_exit=(PLANT_NODE,))
-            while pending and self._due(pending[0]):
-                self._apply(pending.pop(0), pending)
-                last_change = time.monotonic()
-            if self._t_sim != last_t:
-                last_t, last_change = self._t_sim, time.monotonic()
-            elif time.monotonic() - last_change > self.stall_timeout:
-                raise RunFailed(f"simulated time stuck at {self._t_sim:.2f} s for {self.stall_timeout:.0f} s; "
-                                f"end of the plant's log:\n{_tail(plant.log_path)}")
-            self._progress()
-        self._poll_telemetry()
-        self._progress(force=True)
-        plant = self.procs[PLANT_NODE]
-        rc = plant.proc.returncode
-        if rc != 0:
-            raise RunFailed(f"{PLANT_NODE} exited with status {rc}; end of its log:\n{_tail(plant.log_path)}")
-
     def _await_last_answers(self, timeout: float = 10.0, quiet: float = 1.0) -> None:
         """Before the controller is stopped: let the recorder take the answers still on their
         way (under load they reach the plant before the recorder, and a stopped writer's
@@ -373,28 +576,73 @@ class StackRun:
             if counts.get(self._answer_topic, 0) != seen:
                 seen, last_new = counts.get(self._answer_topic, 0), time.monotonic()
 
-    def _finish(self) -> RunOutcome:
+    def finish(self) -> RunOutcome:
+        """After the plant ended: the last answers recorded, every node stopped, the outcome."""
         self._await_last_answers()
-        codes = self.stop()
+        codes = self.stop_nodes()
         failed = {n: rc for n, rc in codes.items() if rc not in (0, None)}
         if failed:
             raise RunFailed("nodes did not shut down cleanly: " +
                             ", ".join(f"{n} (status {rc})" for n, rc in failed.items()))
+        if self._own_session:
+            self.close_session()
+        prefix = self.namespace + "/" if self.namespace else "/"
+        counts = {t: c for t, c in self.recorder.counts.items()
+                  if self._own_session or t.startswith(prefix)}
         return RunOutcome(self.mcap, {n: p.log_path for n, p in self.procs.items()}, codes, self.events,
-                          time.monotonic() - self._started, dict(self.recorder.counts))
+                          time.monotonic() - self._started, counts)
 
-    def stop(self) -> dict[str, int | None]:
-        """Stop every process this run started (SIGINT, then SIGKILL) and close the recording."""
+    def stop_nodes(self) -> dict[str, int | None]:
+        """Stop every node of this loop (SIGINT, then SIGKILL; in a single process: off the
+        executor and destroyed)."""
         codes = {}
         for name in (PLANT_NODE, TUNER_NODE, CONTROLLER_NODE):
             proc = self.procs.get(name)
             if proc is not None:
                 codes[name] = proc.stop(signal.SIGINT, timeout=10.0)
-        if getattr(self, "recorder", None) is not None:
-            self.recorder.close()   # takes what is still queued first
-        if getattr(self, "ros", None) is not None:
-            self.ros.close()
         return codes
+
+    def close_session(self) -> None:
+        if self.session is not None and self._own_session:
+            self.session.close()
+
+    def stop(self) -> dict[str, int | None]:
+        """Stop every node this run started and close the recording (its own session)."""
+        codes = self.stop_nodes()
+        self.close_session()
+        return codes
+
+
+def run_loops(runs: Sequence[StackRun]) -> list[RunOutcome]:
+    """Run several loops (each its :class:`StackRun`, one shared :class:`Session`) side by
+    side from this thread: every loop's nodes start at once, each plant is released once
+    its design is pushed, the run ends when every plant has ended."""
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
+    session = runs[0].session if runs else None
+    try:
+        for run in runs:
+            run.start()
+        for run in runs:
+            run.wait_for_design()
+        for run in runs:
+            run.release()
+        running = list(runs)
+        while running:
+            running = [run for run in running if run.step()]
+            time.sleep(0.05)
+        outcomes = [run.finish() for run in runs]
+        session.recorder.close()
+        return [replace(o, counts={t: c for t, c in session.recorder.counts.items()
+                                   if t.startswith(run.namespace + "/")})
+                for o, run in zip(outcomes, runs)]
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+        for run in runs:
+            run.stop_nodes()
+        if session is not None:
+            session.close()
 
 
 def _raise_interrupt(signum, frame):

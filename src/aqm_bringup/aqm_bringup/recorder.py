@@ -141,19 +141,25 @@ class McapRecorder:
     ``known`` maps topics to ``(type, qos)`` to subscribe at once, before any
     publisher exists (so a fast publisher's first messages are not missed);
     other topics are found by discovery.  ``topics`` limits the recording to
-    those names; ``namespace`` (e.g. ``/router1``) to the topics under it
-    (plus ``known`` ones); ``exclude`` lists topics not recorded.  A topic's
+    those names; ``namespace`` (e.g. ``/router1``) or ``namespaces`` (several loops
+    in one recording) to the topics under them (plus ``known`` ones); ``exclude``
+    lists topics not recorded.  A topic's
     channel is written when its first message arrives, with the QoS profiles its
     publishers offer at that moment.
     """
 
     def __init__(self, context, path: str | os.PathLike, *, topics: list[str] | None = None,
                  known: dict | None = None, exclude: tuple[str, ...] = (), namespace: str = "",
-                 discovery_period: float = 0.1, node_name: str = "aqm_recorder") -> None:
+                 namespaces: list[str] | None = None, discovery_period: float = 0.1,
+                 node_name: str = "aqm_recorder") -> None:
         import rclpy
         from mcap.writer import Writer
 
-        self._node = rclpy.create_node(node_name, namespace=namespace or None, context=context)
+        spaces = [n for n in (namespaces if namespaces is not None else [namespace])]
+        if any(not n.strip("/") for n in spaces):
+            spaces = []          # the root namespace: every topic
+        own = spaces[0] if len(spaces) == 1 else ""
+        self._node = rclpy.create_node(node_name, namespace=own or None, context=context)
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")
@@ -167,8 +173,7 @@ class McapRecorder:
         self._offered: dict[str, list[dict]] = {}
         self._subs = {}
         self._wanted = set(topics) if topics is not None else None
-        ns = namespace.strip("/")
-        self._prefix = f"/{ns}/" if ns else ""
+        self._prefixes = tuple(f"/{n.strip('/')}/" for n in spaces)
         self._exclude = set(exclude)
         self.counts: dict[str, int] = {}
         self._latest: dict[str, bytes] = {}
@@ -202,7 +207,7 @@ class McapRecorder:
                 continue
             if self._wanted is not None and topic not in self._wanted:
                 continue
-            if self._prefix and not topic.startswith(self._prefix):
+            if self._prefixes and not topic.startswith(self._prefixes):
                 continue
             if not self._node.get_publishers_info_by_topic(topic):
                 continue  # only our own subscription so far: wait for a publisher

@@ -83,8 +83,9 @@ CODE_PACKAGES = ("aqm_common", "aqm_plant", "aqm_pid_controller", "aqm_tuner", "
 NOT_IN_RESULTS = ("runner.py", "compare_report.py", "loop_figures.py", "tuning_figures.py", "cli.py",
                   "calibrate.py",
                   "cli_design.py", "cli_loop.py", "orchestrate.py", "processes.py", "recorder.py",
+                  "stack.py",
                   # the ROS adapters and the push bookkeeping: the cells run the loops in-process
-                  "node.py", "push.py")
+                  "node.py", "push.py", "executor.py", "cdr.py")
 
 
 @functools.lru_cache(maxsize=1)

@@ -85,8 +85,9 @@ _OK, _WARN, _ERROR = 0, 1, 2
 
 
 class TunerNode(Node):
-    def __init__(self) -> None:
-        super().__init__(TUNER_NODE)
+    def __init__(self, **kwargs) -> None:
+        # kwargs: rclpy's Node options (context, cli_args, ...), for a composed stack
+        super().__init__(TUNER_NODE, **kwargs)
         self._closing = False
         self._running = False                   # past the start-up checks
         self._publish_lock = threading.Lock()   # one result message at a time, always the newest state
