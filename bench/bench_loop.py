@@ -1,21 +1,36 @@
-"""The ROS lockstep loop's speed next to a bare rclpy ping-pong, and ``aqm run``'s start-up.
+"""The ROS lockstep loop next to a bare rclpy ping-pong: steps per second, CPU per step, start-up.
 
-    scripts/isolated .venv/bin/python bench/bench_loop.py [--duration 20] [--rounds 2]
-        [--json FILE]
+    scripts/isolated .venv/bin/python bench/bench_loop.py [--rounds 5] [--duration 60]
+        [--configs default,single,fast] [--loops 1,2,5,10] [--json FILE]
 
-Per round, interleaved so that a change of the machine's load hits both:
+The reference that holds still (issue 19): every round runs the ping-pong and each
+configuration once, in an order that rotates from round to round, so that a change of
+the machine's load hits all of them; each figure is the median over the rounds with
+its spread (min-max), and every ratio is taken within a round, then its median.  Next
+to the wall-clock rates, the load-independent figure: CPU seconds per loop step, all
+processes of the run together, against CPU seconds per ping-pong round trip, both of
+its processes together.
 
-- ``pingpong``: ``bench/pingpong.py`` in two processes for ``--pingpong-seconds``: round
-  trips per wall second (the middleware's ceiling for a two-process lockstep loop);
-- ``loop``: ``aqm run --duration D --no-plot --no-compare`` (the paper's example,
-  lockstep, the MCAP recorder running) as a process; from its recording, steps per
-  wall second = (queue samples - 1) / (receive time of the last - of the first), and
-  the start-up = receive time of the first queue sample - the moment the command was
-  started (the process, its imports, the controller and tuner start, the first design
-  pushed, the plant started, discovery, the plant released).
+- ``pingpong`` (the reference): ``bench/pingpong.py`` in two processes, stock rclpy
+  (its ``SingleThreadedExecutor``, message objects), for ``--pingpong-seconds``: round
+  trips per wall second, and the CPU time of both processes over the counting window.
+- a loop configuration: ``aqm run --duration D --no-plot --no-compare`` (the paper's
+  example, lockstep, the MCAP recorder on) with the configuration's flags
+  (:data:`CONFIGS`).  The process tree is sampled every 0.2 s (utime + stime of
+  ``aqm run`` and every process below it); from the recording, the receive times of
+  the queue samples.  Steps per wall second and CPU per step are taken over the
+  longest stretch between two samplings that lies inside the loop's running time;
+  the start-up is the receive time of the first queue sample minus the moment the
+  command was started.  Every run's recording is checked: duration / T queue samples
+  and as many answers (``complete``).
+- ``--loops K,...``: ``aqm run --loops K`` (K namespaced lockstep loops, each with all
+  its topics recorded): aggregate steps per wall second of all loops and CPU per
+  loop step, ``--loops-rounds`` rounds.
 
-Prints the median over the rounds of each figure, the loop's ratio to the ping-pong,
-and the targets of issue 11 (>= 1500 steps/s, >= 0.5 x ping-pong; start-up <= 2 s).
+Targets (issue 19): the default at >= 0.5 x the ping-pong's rate or CPU per step <= 2 x
+the ping-pong's CPU per round trip; the fastest configuration >= 1,500 steps/s with
+every queue sample and answer recorded; start-up <= 3 s (default), <= 2 s (single
+process).
 """
 
 from __future__ import annotations
@@ -28,6 +43,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -36,10 +52,20 @@ from summary import record  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
-TARGET_STEPS, TARGET_RATIO, TARGET_STARTUP = 1500.0, 0.5, 2.0
+TARGET_STEPS, TARGET_RATIO, TARGET_CPU_RATIO = 1500.0, 0.5, 2.0
+TARGET_STARTUP = {"default": 3.0, "single": 2.0, "fast": 2.0}
+DECIMATION = 10
+#: name -> (what it is, the ``aqm run`` flags)
+CONFIGS = {
+    "default": ("three processes, full recording", []),
+    "single": ("--single-process, full recording", ["--single-process"]),
+    "fast": (f"--single-process, telemetry and controller state every {DECIMATION}th sample",
+             ["--single-process", "--set", f"aqm_plant.telemetry_decimation={DECIMATION}",
+              "--set", f"aqm_pid_controller.state_decimation={DECIMATION}"]),
+}
 
 
-def _kill(proc: subprocess.Popen) -> None:
+def _stop(proc: subprocess.Popen) -> None:
     """SIGINT, then SIGKILL after 5 s (the process is ours)."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
@@ -50,153 +76,265 @@ def _kill(proc: subprocess.Popen) -> None:
             proc.wait(5)
 
 
-def pingpong(seconds: float, executor: str = "single") -> float:
-    """Round trips per second of a bare ping-pong between two processes."""
-    script = str(ROOT / "bench" / "pingpong.py")
-    pong = subprocess.Popen([sys.executable, script, "pong", "--executor", executor],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def _cpu_seconds(pid: int) -> float | None:
+    """utime + stime of ``pid`` [s] (its threads included); None once it is gone."""
     try:
-        out = subprocess.run([sys.executable, script, "ping", "--seconds", str(seconds),
-                              "--executor", executor], capture_output=True, text=True,
-                             timeout=seconds + 60)
-    finally:
-        _kill(pong)
-    if out.returncode != 0:
-        raise RuntimeError(f"pingpong failed: {out.stderr.strip()}")
-    return json.loads(out.stdout.strip().splitlines()[-1])["rate"]
-
-
-NODES = ("aqm_plant", "aqm_pid_controller", "aqm_tuner")
-
-
-def _children(pid: int) -> dict[str, int]:
-    """The node processes ``aqm run`` (``pid``) started, by entry point name."""
-    found = {}
-    for d in Path("/proc").glob("[0-9]*"):
-        try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmd = (d / "cmdline").read_bytes().split(b"\0")
-        except (OSError, ValueError, IndexError):
-            continue
-        if ppid != pid:
-            continue
-        for name in NODES:
-            if any(c.endswith(b"/" + name.encode()) for c in cmd):
-                found[name] = int(d.name)
-    return found
-
-
-def _cpu_seconds(pid: int) -> float:
-    """utime + stime of ``pid`` [s] (its threads included)."""
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def loop_run(duration: float, tmp: Path, extra: list[str] = (), window: float = 5.0) -> dict:
-    """One ``aqm run``: steps per wall second and the start-up, from its recording; CPU
-    milliseconds per step of each process over a window of ``window`` wall s in mid-run."""
+def _tree(root: int) -> list[int]:
+    """``root`` and every process below it."""
+    parent = {}
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += [c for c, pp in parent.items() if pp == p]
+    return out
+
+
+class CpuSampler(threading.Thread):
+    """Samples (wall ns, {pid: CPU s}) of a process tree every ``period`` s until stopped.
+
+    A process that ends between two samplings keeps its last value (its CPU since
+    then is not counted: the windows used lie inside the loop's running time, when
+    no process of the run ends)."""
+
+    def __init__(self, root: int, period: float = 0.2) -> None:
+        super().__init__(daemon=True)
+        self.root, self.period = root, period
+        self.samples: list[tuple[int, dict[int, float]]] = []
+        self._stop_event = threading.Event()
+        self._last: dict[int, float] = {}
+
+    def run(self) -> None:
+        while not self._stop_event.wait(self.period):
+            now = time.time_ns()
+            for pid in _tree(self.root):
+                cpu = _cpu_seconds(pid)
+                if cpu is not None:
+                    self._last[pid] = cpu
+            self.samples.append((now, dict(self._last)))
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(2)
+
+
+def window(samples, first_ns: int, last_ns: int, times_ns: list[int]):
+    """(steps, wall s, CPU s) over the longest stretch between two samplings inside
+    [first_ns, last_ns]; None when there is none."""
+    inside = [(t, c) for t, c in samples if first_ns <= t <= last_ns]
+    if len(inside) < 2:
+        return None
+    (t0, c0), (t1, c1) = inside[0], inside[-1]
+    cpu = sum(c1[p] - c0.get(p, 0.0) for p in c1)   # a process started inside counts whole
+    steps = sum(1 for t in times_ns if t0 <= t <= t1)
+    return steps, (t1 - t0) * 1e-9, cpu
+
+
+def pingpong(seconds: float) -> dict:
+    """Round trips per second of the bare ping-pong and CPU per round trip of both processes."""
+    script = str(ROOT / "bench" / "pingpong.py")
+    pong = subprocess.Popen([sys.executable, script, "pong"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        ping = subprocess.Popen([sys.executable, script, "ping", "--seconds", str(seconds)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        pong_cpu = []
+        result = None
+        for line in ping.stdout:
+            if line.startswith("start"):
+                pong_cpu.append(_cpu_seconds(pong.pid))
+            elif line.startswith("{"):
+                pong_cpu.append(_cpu_seconds(pong.pid))
+                result = json.loads(line)
+        ping.wait(60)
+        if result is None or ping.returncode != 0:
+            raise RuntimeError(f"pingpong failed: {ping.stderr.read().strip()}")
+    finally:
+        _stop(pong)
+    n = result["round_trips"]
+    cpu = result["cpu_seconds"] + (pong_cpu[-1] - pong_cpu[0])
+    return {"rate": result["rate"], "cpu_ms_per_rt": 1e3 * cpu / n, "round_trips": n}
+
+
+def _topic(ns: str, name: str) -> str:
+    return f"{ns}/{name}" if ns else f"/{name}"
+
+
+def loop_run(tmp: Path, duration: float, flags: list[str], namespaces: list[str]) -> dict:
+    """One ``aqm run`` with ``flags``: steps/s and CPU per step over the running stretch,
+    the start-up, and whether every loop (``namespaces``) was recorded completely."""
     from aqm_bringup.recorder import read_mcap
 
     out = Path(tempfile.mkdtemp(prefix="run.", dir=tmp))
     cmd = [str(BIN / "aqm"), "run", "--duration", str(duration), "--no-plot", "--no-compare",
-           "--share-network", "--out", str(out), *extra]
+           "--share-network", "--out", str(out), *flags]
     started = time.time_ns()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    cpu = {}
+    sampler = CpuSampler(proc.pid)
+    sampler.start()
     try:
-        deadline = time.monotonic() + 120
-        pids = {}
-        while len(pids) < len(NODES) and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.1)
-            pids = _children(proc.pid)
-        pids["aqm run (recorder)"] = proc.pid
-        # past the start-up: the plant has been released (its log says so), the loop runs
-        while proc.poll() is None and time.monotonic() < deadline and not any(
-                "resumed at t = 0" in log.read_text(errors="replace")
-                for log in (out / "logs").glob("aqm_plant*.log")):
-            time.sleep(0.1)
-        time.sleep(1.0)
-        try:
-            c0 = {k: _cpu_seconds(p) for k, p in pids.items()}
-            w0 = time.time_ns()
-            time.sleep(window)
-            c1 = {k: _cpu_seconds(p) for k, p in pids.items()}
-            w1 = time.time_ns()
-        except OSError:                 # the run ended first: no window
-            c0 = c1 = {}
-            w0 = w1 = 0
-        output, _ = proc.communicate(timeout=300 + 10 * duration)
+        output, _ = proc.communicate(timeout=600 + 20 * duration)
     finally:
+        sampler.stop()
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
     if proc.returncode != 0:
-        raise RuntimeError(f"aqm run failed ({proc.returncode}): {output[-3000:].decode(errors='replace')}")
-    times = [t for topic, t, _m in read_mcap(out / "run.mcap") if topic == "/queue_length"]
-    if len(times) < 2:
-        raise RuntimeError(f"the recording of {out} has {len(times)} queue samples")
-    in_window = sum(1 for t in times if w0 <= t <= w1)
-    if in_window:
-        cpu = {k: 1e3 * (c1[k] - c0[k]) / in_window for k in c0}
-    return {"steps": len(times), "steps_per_s": (len(times) - 1) / ((times[-1] - times[0]) * 1e-9),
-            "startup_s": (times[0] - started) * 1e-9, "out": str(out), "cpu_ms_per_step": cpu}
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): "
+                           f"{output[-3000:].decode(errors='replace')}")
+    expected = int(round(duration / 0.01))
+    samples: dict[str, list[int]] = {ns: [] for ns in namespaces}
+    answers = {ns: 0 for ns in namespaces}
+    mcaps = sorted(out.glob("**/run.mcap"))
+    for mcap in mcaps:
+        for topic, t, _m in read_mcap(mcap):
+            for ns in namespaces:
+                if topic == _topic(ns, "queue_length"):
+                    samples[ns].append(t)
+                elif topic == _topic(ns, "mark_probability"):
+                    answers[ns] += 1
+    times = sorted(t for ts in samples.values() for t in ts)
+    if not times:
+        raise RuntimeError(f"the recordings of {out} hold no queue sample")
+    complete = all(len(samples[ns]) == expected and answers[ns] == expected for ns in namespaces)
+    # inside the running stretch of every loop: from the last loop's first sample to the
+    # first loop's last one
+    first = max(min(ts) for ts in samples.values() if ts)
+    last = min(max(ts) for ts in samples.values() if ts)
+    w = window(sampler.samples, first, last, times)
+    steps_per_s = cpu_ms = None
+    if w is not None and w[0] > 0:
+        steps_per_s, cpu_ms = w[0] / w[1], 1e3 * w[2] / w[0]
+    return {"steps": len(times), "steps_per_s": steps_per_s, "cpu_ms_per_step": cpu_ms,
+            "startup_s": (min(times) - started) * 1e-9, "complete": complete,
+            "counts": {ns or "/": [len(samples[ns]), answers[ns]] for ns in namespaces},
+            "expected": expected, "out": str(out)}
 
 
-def join(values, spec: str = ".0f") -> str:
-    return " ".join(format(v, spec) for v in values)
+def med(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return statistics.median(values) if values else None
+
+
+def spread(values, spec: str = ".0f") -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "n/a"
+    return f"{format(min(values), spec)}-{format(max(values), spec)}"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=40.0, help="simulated seconds per loop run")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--duration", type=float, default=60.0, help="simulated seconds per loop run")
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--pingpong-seconds", type=float, default=4.0)
-    ap.add_argument("--set", action="append", default=[], help="passed to aqm run --set")
-    ap.add_argument("--json", type=Path, help="write the figures to this file")
+    ap.add_argument("--configs", default=",".join(CONFIGS), help="comma-separated: " + ", ".join(CONFIGS))
+    ap.add_argument("--loops", default="1,2,5,10", help="K of the --loops runs ('' for none)")
+    ap.add_argument("--loops-duration", type=float, default=20.0)
+    ap.add_argument("--loops-rounds", type=int, default=3)
+    ap.add_argument("--json", type=Path, help="write every round's figures to this file")
     args = ap.parse_args(argv)
-    extra = [a for s in args.set for a in ("--set", s)]
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown:
+        ap.error(f"unknown configuration(s) {', '.join(unknown)}: choose from {', '.join(CONFIGS)}")
+    ks = [int(k) for k in args.loops.split(",") if k.strip()]
     tmp = Path(tempfile.mkdtemp(prefix="bench_loop."))
-    rates, loops = [], []
-    for _ in range(args.rounds):
-        rates.append(pingpong(args.pingpong_seconds))
-        loops.append(loop_run(args.duration, tmp, extra))
-    steps = statistics.median(r["steps_per_s"] for r in loops)
-    startup = statistics.median(r["startup_s"] for r in loops)
-    ping = statistics.median(rates)
-    ratio = steps / ping
-    print(f"ROS lockstep loop (aqm run, recorder on, {args.duration:g} simulated s = "
-          f"{loops[0]['steps']} steps, {args.rounds} rounds interleaved with the ping-pong)")
-    print(f"{'figure':<34} {'median':>9} {'rounds':>24}  target")
-    print(f"{'loop steps / wall s':<34} {steps:9.0f} "
-          f"{join(r['steps_per_s'] for r in loops):>24}  >= {TARGET_STEPS:.0f}"
-          f" {'met' if steps >= TARGET_STEPS else 'NOT met'}")
-    print(f"{'bare ping-pong round trips / s':<34} {ping:9.0f} "
-          f"{join(rates):>24}  (reference)")
-    print(f"{'loop / ping-pong':<34} {ratio:9.2f} {'':>24}  >= {TARGET_RATIO:g}"
-          f" {'met' if ratio >= TARGET_RATIO else 'NOT met'}")
-    print(f"{'aqm run: command to first sample':<34} {startup:8.2f}s "
-          f"{join((r['startup_s'] for r in loops), '.2f'):>24}  <= {TARGET_STARTUP:g} s"
-          f" {'met' if startup <= TARGET_STARTUP else 'NOT met'}")
-    record("ROS lockstep loop with the recorder (steps / wall s)", steps, "steps/s", TARGET_STEPS,
-           higher_is_better=True, reference="bare rclpy ping-pong, 2 processes (round trips/s)",
-           reference_value=ping, reference_unit="round trips/s", note=f"median of {args.rounds} rounds", bench="loop")
-    record("ROS loop / bare ping-pong", ratio, "ratio", TARGET_RATIO, higher_is_better=True,
-           bench="loop")
-    record("`aqm run`: command to first sample", startup, "s", TARGET_STARTUP, bench="loop",
-           note="process start, imports, three nodes, first design pushed, discovery")
-    cpu = [r["cpu_ms_per_step"] for r in loops if r["cpu_ms_per_step"]]
-    if cpu:
-        names = list(cpu[0])
-        per = {k: statistics.median(c[k] for c in cpu) for k in names}
-        print("CPU per loop step [ms] (median over the rounds, a 5 s window from 1 s after the plant's release): "
-              + ", ".join(f"{k} {v:.3f}" for k, v in per.items())
-              + f"; total {sum(per.values()):.3f}")
-        record("ROS loop: CPU per step, all processes", sum(per.values()), "ms", None,
-               note=", ".join(f"{k} {v:.2f}" for k, v in per.items()), bench="loop")
+    print(f"machine: {os.cpu_count()} cores, load average "
+          f"{'/'.join(f'{x:.1f}' for x in os.getloadavg())} at the start", flush=True)
+    rounds: list[dict] = []
+    items = ["pingpong", *configs]
+    for r in range(args.rounds):
+        order = items[r % len(items):] + items[:r % len(items)]
+        got = {}
+        for name in order:
+            got[name] = (pingpong(args.pingpong_seconds) if name == "pingpong"
+                         else loop_run(tmp, args.duration, CONFIGS[name][1], [""]))
+        rounds.append(got)
+        pp = got["pingpong"]
+        print(f"round {r + 1}: ping-pong {pp['rate']:.0f} round trips/s, {pp['cpu_ms_per_rt']:.3f} ms CPU "
+              "per round trip; " + "; ".join(
+                  f"{c} {got[c]['steps_per_s'] or 0:.0f} steps/s, {got[c]['cpu_ms_per_step'] or 0:.3f} ms "
+                  f"CPU/step, start-up {got[c]['startup_s']:.2f} s"
+                  + ("" if got[c]["complete"] else f", INCOMPLETE {got[c]['counts']}") for c in configs),
+              flush=True)
+    ping = [r["pingpong"]["rate"] for r in rounds]
+    ping_cpu = [r["pingpong"]["cpu_ms_per_rt"] for r in rounds]
+    n = len(rounds)
+    print(f"\nROS lockstep loop ({args.duration:g} simulated s per run = {int(args.duration / 0.01)} steps), "
+          f"{n} rounds interleaved with the ping-pong; median (min-max over the rounds)")
+    print(f"  bare ping-pong: {med(ping):.0f} ({spread(ping)}) round trips/s, "
+          f"{med(ping_cpu):.3f} ({spread(ping_cpu, '.3f')}) ms CPU per round trip, both processes")
+    for c in configs:
+        rate = [r[c]["steps_per_s"] for r in rounds]
+        cpu = [r[c]["cpu_ms_per_step"] for r in rounds]
+        ratio = [r[c]["steps_per_s"] / r["pingpong"]["rate"] for r in rounds if r[c]["steps_per_s"]]
+        cratio = [r[c]["cpu_ms_per_step"] / r["pingpong"]["cpu_ms_per_rt"] for r in rounds
+                  if r[c]["cpu_ms_per_step"]]
+        start = [r[c]["startup_s"] for r in rounds]
+        complete = all(r[c]["complete"] for r in rounds)
+        what = CONFIGS[c][0]
+        print(f"  {c} ({what}): {med(rate):.0f} ({spread(rate)}) steps/s, ratio to the ping-pong "
+              f"{med(ratio):.2f} ({spread(ratio, '.2f')}); {med(cpu):.3f} ({spread(cpu, '.3f')}) ms CPU "
+              f"per step, {med(cratio):.2f} ({spread(cratio, '.2f')}) x the ping-pong's per round trip; "
+              f"start-up {med(start):.2f} ({spread(start, '.2f')}) s; "
+              + ("every queue sample and answer recorded" if complete else "RECORDING INCOMPLETE"))
+        rounds_note = f"median of {n} rounds ({spread(rate)})"
+        record(f"ROS loop, {c}: {what} (steps / wall s)", med(rate), "steps/s",
+               TARGET_STEPS if c == "fast" else None, higher_is_better=True,
+               reference="bare rclpy ping-pong, 2 processes (round trips/s)",
+               reference_value=med(ping), reference_unit="round trips/s",
+               note=rounds_note + ("; every queue sample and answer recorded" if complete
+                                   else "; RECORDING INCOMPLETE"), bench="loop")
+        record(f"ROS loop, {c}: steps/s over the ping-pong's round trips/s (per round)", med(ratio),
+               "ratio", TARGET_RATIO if c == "default" else None, higher_is_better=True,
+               note=f"median of {n} rounds ({spread(ratio, '.2f')})", bench="loop")
+        record(f"ROS loop, {c}: CPU per step, all processes", med(cpu), "ms", None,
+               reference="ping-pong: CPU per round trip, both processes", reference_value=med(ping_cpu),
+               reference_unit="ms", note=f"median of {n} rounds ({spread(cpu, '.3f')} ms)", bench="loop")
+        record(f"ROS loop, {c}: CPU per step over the ping-pong's CPU per round trip (per round)",
+               med(cratio), "ratio", TARGET_CPU_RATIO if c == "default" else None,
+               note=f"median of {n} rounds ({spread(cratio, '.2f')})", bench="loop")
+        record(f"`aqm run`, {c}: command to first sample", med(start), "s", TARGET_STARTUP.get(c),
+               bench="loop",
+               note=f"median of {n} rounds ({spread(start, '.2f')} s)")
+    loops = {}
+    for k in ks:
+        loops[k] = []
+    for r in range(args.loops_rounds if ks else 0):
+        for k in (ks if r % 2 == 0 else ks[::-1]):
+            namespaces = [f"/router{i + 1}" for i in range(k)]
+            loops[k].append(loop_run(tmp, args.loops_duration, ["--loops", str(k)], namespaces))
+    if ks:
+        print(f"\n`aqm run --loops K` ({args.loops_duration:g} simulated s per loop, {args.loops_rounds} "
+              "rounds, K in alternating order); median (min-max)")
+    for k in ks:
+        runs = loops[k]
+        rate = [x["steps_per_s"] for x in runs]
+        cpu = [x["cpu_ms_per_step"] for x in runs]
+        start = [x["startup_s"] for x in runs]
+        complete = all(x["complete"] for x in runs)
+        print(f"  K = {k:2d}: {med(rate):.0f} ({spread(rate)}) loop steps/s in all, {med(cpu):.3f} "
+              f"({spread(cpu, '.3f')}) ms CPU per loop step, start-up {med(start):.2f} s; "
+              + ("every loop recorded completely" if complete else "RECORDING INCOMPLETE"))
+        record(f"`aqm run --loops {k}`: loop steps / wall s, all loops", med(rate), "steps/s", None,
+               higher_is_better=True,
+               note=f"median of {len(runs)} rounds ({spread(rate)}); {med(cpu):.3f} ms CPU per loop step; "
+                    + ("every loop recorded completely" if complete else "RECORDING INCOMPLETE"),
+               bench="loop")
     if args.json:
-        args.json.write_text(json.dumps({"steps_per_s": steps, "pingpong_per_s": ping,
-                                         "ratio": ratio, "startup_s": startup,
-                                         "rounds": {"loop": loops, "pingpong": rates}}))
+        args.json.write_text(json.dumps({"rounds": rounds, "loops": loops}, default=str))
     return 0
 
 

@@ -1,17 +1,21 @@
 """A bare rclpy ping-pong between two processes: the middleware's round-trip rate.
 
 The reference of the ROS loop's steps per second (``bench_loop.py``): the same
-message type (geometry_msgs/PointStamped), the same QoS (the loop's: reliable,
-keep-last 1000) and the same executor as the nodes, and each end answers from
-its subscription callback, as the plant and the controller do.  Nothing else
-happens per round trip, so this is the most a two-process lockstep loop could do.
+message type (geometry_msgs/PointStamped) and QoS (the loop's: reliable,
+keep-last 10000), and each end answers from its subscription callback, as the
+plant and the controller do, with plain rclpy: its ``SingleThreadedExecutor`` and
+message objects (the nodes run :class:`aqm_common.executor.LoopExecutor` and write
+CDR bytes since issue 19; the reference stays what any rclpy user writes).  Nothing
+else happens per round trip.
 
     python bench/pingpong.py pong [--executor single|events]
     python bench/pingpong.py ping --seconds 5 [--executor single|events]
 
-``ping`` waits for its peer, lets the match settle, then counts round trips for
-``--seconds`` and prints one JSON line ``{"round_trips": n, "seconds": s,
-"rate": n / s}``; ``pong`` echoes until SIGINT.  Run both in one isolated
+``ping`` waits for its peer, lets the match settle, prints ``start`` when it begins
+to count, counts round trips for ``--seconds`` and prints one JSON line
+``{"round_trips": n, "seconds": s, "rate": n / s, "cpu_seconds": c}`` (``c``: its
+own CPU time over the count; ``bench_loop.py`` reads the pong's from /proc at the
+two lines); ``pong`` echoes until SIGINT.  Run both in one isolated
 environment (``scripts/isolated``, the same ``ROS_DOMAIN_ID``).
 """
 
@@ -88,14 +92,17 @@ def main(argv: list[str] | None = None) -> int:
         settle = time.monotonic() + 0.5
         while time.monotonic() < settle:
             executor.spin_once(timeout_sec=0.05)
+        print("start", flush=True)
+        cpu0 = time.process_time()
         state.update(running=True, start=time.perf_counter())
         state["end"] = state["start"] + args.seconds
         pub.publish(msg)
         while state["running"]:
             executor.spin_once(timeout_sec=0.1)
+        cpu = time.process_time() - cpu0
         seconds = state["end"] - state["start"]
         print(json.dumps({"round_trips": state["n"], "seconds": seconds,
-                          "rate": state["n"] / seconds}), flush=True)
+                          "rate": state["n"] / seconds, "cpu_seconds": cpu}), flush=True)
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
