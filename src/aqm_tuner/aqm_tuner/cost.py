@@ -284,6 +284,10 @@ class PsiEvaluator:
         tail_end = band_end if self.digital else 1e7 / h
         self._band_end = band_end
         self._cap = band_end if self.digital else 4000.0 / h
+        if self.digital:
+            # the band end pi/T is a candidate of every evaluation: its responses once
+            self._band_end_w = np.array([band_end])
+            self._band_end_responses = self._responses(self._band_end_w)
         if top < tail_end:
             tw = [np.geomspace(top, tail_end, 400 if self.digital else 1200)]
             for c in (wts.w1_num, wts.w1_den, wts.w2_num, wts.w2_den):
@@ -293,7 +297,8 @@ class PsiEvaluator:
                         if mag > 0:
                             zeta = min(1.0, abs(z.real) / mag)
                             tw.append(mag * (1 + np.linspace(-3, 3, 13) * max(zeta, 1e-3)))
-            tw = np.unique(np.concatenate(tw))
+            tw = np.sort(np.concatenate(tw))
+            tw = tw[np.concatenate([[True], tw[1:] != tw[:-1]])]   # np.unique, no masked-array check
             self._tail_w = tw[(tw >= top) & (tw <= tail_end)]
             self._tail_w1, self._tail_w2 = wts.mag2(self._tail_w)
         else:
@@ -313,9 +318,10 @@ class PsiEvaluator:
         w1, w2 = self.weights.mag2(w)
         return m.lhat(w), m.integral(w), m.derivative(w), w1, w2
 
-    def f_at(self, x, omega):
-        """f(w) at gains x = (r0, r1, r2) for an array of frequencies."""
-        lh, I, Dd, w1, w2 = self._responses(omega)
+    def f_at(self, x, omega, responses=None):
+        """f(w) at gains x = (r0, r1, r2) for an array of frequencies (``responses``: those
+        of :meth:`_responses` at ``omega``, when known)."""
+        lh, I, Dd, w1, w2 = self._responses(omega) if responses is None else responses
         r0, r1, r2 = x
         L = lh * (r1 + r0 * I + (r2 - self.model.op.R0) * Dd)
         return (w1 + w2 * np.abs(L) ** 2) / np.abs(1.0 + L) ** 2
@@ -537,9 +543,11 @@ class PsiEvaluator:
             kmin = kmin[pred >= 0.5 * floor]
         if floor > 0 and kmax.size:
             kmax = kmax[F[kmax] >= 0.5 * floor]
-        idx = np.union1d(kmax, kmin).astype(int)
+        # the sorted union of the two (np.union1d, without its masked-array check)
+        idx = np.sort(np.concatenate([kmax, kmin]))
         if idx.size == 0:
             return np.zeros(0), np.zeros(0)
+        idx = idx[np.concatenate([[True], idx[1:] != idx[:-1]])].astype(int)
         return self._refine(x, w[idx - 1], w[idx], w[idx + 1])
 
     def evaluate(self, x, *, relative_floor: float = 0.0) -> PsiResult:
@@ -580,9 +588,8 @@ class PsiEvaluator:
             checked = start
             if self.digital and start < self._band_end:
                 # the band end pi/T is part of the digital band
-                wb = np.array([self._band_end])
-                cand_w.append(wb)
-                cand_f.append(self.f_at(x, wb))
+                cand_w.append(self._band_end_w)
+                cand_f.append(self.f_at(x, self._band_end_w, self._band_end_responses))
         cw = np.concatenate(cand_w)
         cf = np.concatenate(cand_f)
         i = int(np.argmax(cf))

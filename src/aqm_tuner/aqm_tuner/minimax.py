@@ -69,45 +69,48 @@ def simplex_qp(M: np.ndarray, f: np.ndarray, iterations: int = 200,
         lam[int(np.argmax(f[:ns]))] = 1.0
     free = lam > 0
     scale = max(1.0, float(np.max(np.abs(M))), float(np.max(np.abs(f))))
+    tiny, small = 1e-12 * scale, 1e-13 * scale
+    eyes = {}
     for _ in range(iterations):
         r = M @ lam - f
-        F = np.nonzero(free)[0]
+        F = free.nonzero()[0]
         p = np.zeros(m)
         unbounded = False
         k = F.size
-        eF = e[F]
-        if k > 1 or (k == 1 and eF[0] == 0):
+        # F is ascending and the simplex entries come first: its first s are the peaks'
+        s = int(np.count_nonzero(F < ns))
+        if k > 1 or (k == 1 and s == 0):
             # a basis of the null space of eF' p_F = 0: unit vectors of the free constraint
             # multipliers, differences e_j - e_last of the free peak multipliers (not
             # orthonormal; the reduced problem and its flat directions do not need it)
-            simplex = np.nonzero(eF)[0]
             Z = np.eye(k)
-            if simplex.size:
-                last = simplex[-1]
-                Z[last, simplex] = -1.0
-                Z = np.delete(Z, last, axis=1)
-            Hr = Z.T @ M[F][:, F] @ Z
+            if s:
+                Z[s - 1, :s] = -1.0
+                cols = eyes.get((k, s))
+                if cols is None:
+                    cols = eyes[(k, s)] = [j for j in range(k) if j != s - 1]
+                Z = Z[:, cols]
+            Hr = Z.T @ M[np.ix_(F, F)] @ Z
             gr = Z.T @ r[F]
             ev, V = np.linalg.eigh(0.5 * (Hr + Hr.T))
             gv = V.T @ gr
-            tiny = 1e-12 * scale
             flat = ev <= tiny
-            if np.any(flat & (np.abs(gv) > 1e-13 * scale)):
+            if (flat & (np.abs(gv) > small)).any():
                 y = -V[:, flat] @ gv[flat]          # zero curvature, descent
                 unbounded = True
             else:
                 y = -V[:, ~flat] @ (gv[~flat] / ev[~flat])
             p[F] = Z @ y
-        if np.max(np.abs(p)) <= 1e-12:         # no move on this face (rounding level)
+        if np.abs(p).max() <= 1e-12:         # no move on this face (rounding level)
             # optimal on this face? multipliers of the zero bounds
-            Fs = F[e[F] > 0]
-            nu = float(np.mean(r[Fs])) if Fs.size else 0.0
-            W = np.nonzero(~free)[0]
+            Fs = F[:s]
+            nu = float(np.mean(r[Fs])) if s else 0.0
+            W = (~free).nonzero()[0]
             if W.size == 0:
                 return lam
             mult = r[W] - nu * e[W]
             j = int(np.argmin(mult))
-            if mult[j] >= -1e-12 * scale:
+            if mult[j] >= -tiny:
                 return lam
             free[W[j]] = True
             continue
