@@ -1,7 +1,7 @@
 """The ROS lockstep loop next to a bare rclpy ping-pong: steps per second, CPU per step, start-up.
 
     scripts/isolated .venv/bin/python bench/bench_loop.py [--rounds 5] [--duration 60]
-        [--configs default,single,fast] [--loops 1,2,5,10] [--json FILE]
+        [--configs default,single,fast,rclpy-cdr,rclpy-executor] [--loops 1,2,5,10] [--json FILE]
 
 The reference that holds still (issue 19): every round runs the ping-pong and each
 configuration once, in an order that rotates from round to round, so that a change of
@@ -16,7 +16,9 @@ its processes together.
   trips per wall second, and the CPU time of both processes over the counting window.
 - a loop configuration: ``aqm run --duration D --no-plot --no-compare`` (the paper's
   example, lockstep, the MCAP recorder on) with the configuration's flags
-  (:data:`CONFIGS`).  The process tree is sampled every 0.2 s (utime + stime of
+  (:data:`CONFIGS`; ``rclpy-cdr`` and ``rclpy-executor`` are the default with rclpy's
+  serialisation or rclpy's executors in place of aqm_common's hand-written ones, the
+  side by side that justifies them).  The process tree is sampled every 0.2 s (utime + stime of
   ``aqm run`` and every process below it); from the recording, the receive times of
   the queue samples.  Steps per wall second and CPU per step are taken over the
   longest stretch between two samplings that lies inside the loop's running time;
@@ -55,13 +57,18 @@ BIN = Path(sys.executable).parent
 TARGET_STEPS, TARGET_RATIO, TARGET_CPU_RATIO = 1500.0, 0.5, 2.0
 TARGET_STARTUP = {"default": 3.0, "single": 2.0, "fast": 2.0}
 DECIMATION = 10
-#: name -> (what it is, the ``aqm run`` flags)
+#: name -> (what it is, the ``aqm run`` flags, environment variables of the run)
 CONFIGS = {
-    "default": ("three processes, full recording", []),
-    "single": ("--single-process, full recording", ["--single-process"]),
+    "default": ("three processes, full recording", [], {}),
+    "single": ("--single-process, full recording", ["--single-process"], {}),
     "fast": (f"--single-process, telemetry and controller state every {DECIMATION}th sample",
              ["--single-process", "--set", f"aqm_plant.telemetry_decimation={DECIMATION}",
-              "--set", f"aqm_pid_controller.state_decimation={DECIMATION}"]),
+              "--set", f"aqm_pid_controller.state_decimation={DECIMATION}"], {}),
+    # the side by side of the hand-written parts against rclpy's own (docs/performance.md)
+    "rclpy-cdr": ("the default with rclpy's serialize_message/deserialize_message (AQM_CDR=rclpy)",
+                  [], {"AQM_CDR": "rclpy"}),
+    "rclpy-executor": ("the default with rclpy's executors (AQM_EXECUTOR=rclpy)", [],
+                       {"AQM_EXECUTOR": "rclpy"}),
 }
 
 
@@ -171,7 +178,8 @@ def _topic(ns: str, name: str) -> str:
     return f"{ns}/{name}" if ns else f"/{name}"
 
 
-def loop_run(tmp: Path, duration: float, flags: list[str], namespaces: list[str]) -> dict:
+def loop_run(tmp: Path, duration: float, flags: list[str], namespaces: list[str],
+             env: dict | None = None) -> dict:
     """One ``aqm run`` with ``flags``: steps/s and CPU per step over the running stretch,
     the start-up, and whether every loop (``namespaces``) was recorded completely."""
     from aqm_bringup.recorder import read_mcap
@@ -180,7 +188,8 @@ def loop_run(tmp: Path, duration: float, flags: list[str], namespaces: list[str]
     cmd = [str(BIN / "aqm"), "run", "--duration", str(duration), "--no-plot", "--no-compare",
            "--share-network", "--out", str(out), *flags]
     started = time.time_ns()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, **(env or {})})
     sampler = CpuSampler(proc.pid)
     sampler.start()
     try:
@@ -260,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         got = {}
         for name in order:
             got[name] = (pingpong(args.pingpong_seconds) if name == "pingpong"
-                         else loop_run(tmp, args.duration, CONFIGS[name][1], [""]))
+                         else loop_run(tmp, args.duration, CONFIGS[name][1], [""], CONFIGS[name][2]))
         rounds.append(got)
         pp = got["pingpong"]
         print(f"round {r + 1}: ping-pong {pp['rate']:.0f} round trips/s, {pp['cpu_ms_per_rt']:.3f} ms CPU "

@@ -168,3 +168,21 @@ def test_spin_once_waits_for_work_until_its_timeout(context):
     assert ticks == [1] and time.monotonic() - t < 2
     ex.shutdown()
     node.destroy_node()
+
+
+def test_make_executor_default_and_rclpy(context, monkeypatch):
+    """``AQM_EXECUTOR`` (the benchmark's side by side): LoopExecutor unless it says
+    ``rclpy``; a value that is neither is refused by name."""
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+
+    from aqm_common.executor import EXECUTOR_ENV, make_executor
+
+    monkeypatch.delenv(EXECUTOR_ENV, raising=False)
+    assert type(make_executor(context=context)) is LoopExecutor
+    assert type(make_executor(context=context, reentrant=True)) is LoopExecutor
+    monkeypatch.setenv(EXECUTOR_ENV, "rclpy")
+    assert type(make_executor(context=context)) is SingleThreadedExecutor
+    assert type(make_executor(context=context, reentrant=True)) is MultiThreadedExecutor
+    monkeypatch.setenv(EXECUTOR_ENV, "events")
+    with pytest.raises(ValueError, match="AQM_EXECUTOR='events'.*'loop'.*'rclpy'"):
+        make_executor(context=context)

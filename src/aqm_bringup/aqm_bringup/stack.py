@@ -67,11 +67,11 @@ def make_node(name: str, context=None, *, params: Mapping[str, Any] | None = Non
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``aqm_stack``: the three nodes on one executor, with this command
     line's ``--ros-args``."""
-    from aqm_common.executor import LoopExecutor
+    from aqm_common.executor import make_executor
     from aqm_common.ros import run_node
 
     return run_node(lambda: [node_class(name)() for name in ORDER], args,
-                    executor_factory=LoopExecutor)
+                    executor_factory=lambda: make_executor(reentrant=True))
 
 
 if __name__ == "__main__":

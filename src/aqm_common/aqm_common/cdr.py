@@ -107,3 +107,58 @@ def diagnostic_array(sec: int, nanosec: int, frame_id: str, level: int, name: st
         offset = _string(parts, offset, key)
         offset = _string(parts, offset, value)
     return b"".join(parts)
+
+
+#: the environment variable that puts rclpy's serialisation behind these functions
+#: (``AQM_CDR=rclpy``): the same bytes through ``rclpy.serialization`` (message objects,
+#: ``serialize_message``/``deserialize_message``), for the side by side of
+#: ``bench/bench_loop.py`` (docs/performance.md); unset, the module never imports rclpy
+CDR_ENV = "AQM_CDR"
+
+
+def _use_rclpy() -> None:
+    """Replace this module's encoders and decoder with rclpy's serialisation."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from geometry_msgs.msg import PointStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    def rclpy_point_stamped(sec, nanosec, frame_id, x, y, z):
+        m = PointStamped()
+        m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
+        m.point.x, m.point.y, m.point.z = x, y, z
+        return serialize_message(m)
+
+    def rclpy_clock(sec, nanosec):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = sec, nanosec
+        return serialize_message(m)
+
+    def rclpy_read_point_stamped(data):
+        m = deserialize_message(bytes(data), PointStamped)
+        return m.header.stamp.sec, m.header.stamp.nanosec, m.point.x, m.point.y, m.point.z
+
+    def rclpy_diagnostic_array(sec, nanosec, frame_id, level, name, message, hardware_id, values):
+        m = DiagnosticArray()
+        m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
+        m.status = [DiagnosticStatus(level=bytes((level,)), name=name, message=message,
+                                     hardware_id=hardware_id,
+                                     values=[KeyValue(key=k, value=v) for k, v in values])]
+        return serialize_message(m)
+
+    g = globals()
+    g.update(point_stamped=rclpy_point_stamped, clock=rclpy_clock,
+             read_point_stamped=rclpy_read_point_stamped, diagnostic_array=rclpy_diagnostic_array)
+
+
+def _select() -> None:
+    import os
+
+    kind = os.environ.get(CDR_ENV, "")
+    if kind == "rclpy":
+        _use_rclpy()
+    elif kind not in ("", "hand"):
+        raise ValueError(f"{CDR_ENV}={kind!r}: allowed 'hand' (the default) or 'rclpy'")
+
+
+_select()

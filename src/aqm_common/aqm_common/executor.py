@@ -38,6 +38,7 @@ timers, subscriptions, guard conditions, clients, services.
 from __future__ import annotations
 
 import inspect
+import os
 import threading
 import time
 from collections import deque
@@ -46,11 +47,12 @@ from typing import Any
 
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import InvalidHandle
-from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor, ShutdownException,
+                             SingleThreadedExecutor)
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.waitable import NumberOfEntities
 
-__all__ = ["LoopExecutor"]
+__all__ = ["LoopExecutor", "make_executor", "EXECUTOR_ENV"]
 
 _SUB, _TIMER, _SERVICE, _SLOW = 0, 1, 2, 3
 #: [s] the QoS-event waitables are in one wait of every this long (see LoopExecutor._wait)
@@ -370,3 +372,24 @@ class LoopExecutor(SingleThreadedExecutor):
         self._plan = None
         self._ready.clear()
         return done
+
+
+#: the environment variable that selects rclpy's own executors instead of
+#: :class:`LoopExecutor` (``AQM_EXECUTOR=rclpy``): the side by side of
+#: ``bench/bench_loop.py`` (docs/performance.md)
+EXECUTOR_ENV = "AQM_EXECUTOR"
+
+
+def make_executor(*, context=None, reentrant: bool = False):
+    """The executor of a node process or of the composed stack: :class:`LoopExecutor`,
+    or with ``AQM_EXECUTOR=rclpy`` rclpy's ``SingleThreadedExecutor`` (``reentrant``:
+    nodes with callbacks that wait for others, the tuner's: its ``MultiThreadedExecutor``
+    with 4 threads, as before issue 19)."""
+    kind = os.environ.get(EXECUTOR_ENV, "")
+    if kind in ("", "loop"):
+        return LoopExecutor(context=context)
+    if kind == "rclpy":
+        if reentrant:
+            return MultiThreadedExecutor(num_threads=4, context=context)
+        return SingleThreadedExecutor(context=context)
+    raise ValueError(f"{EXECUTOR_ENV}={kind!r}: allowed 'loop' (the default) or 'rclpy'")

@@ -37,7 +37,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import cdr
-from .executor import LoopExecutor
+from .executor import make_executor
 from .interfaces import LOOP_QOS_DEPTH
 from .params import ParameterError, ParamSpec, did_you_mean, validate
 from .timeutil import ns_to_stamp, stamp_to_ns
@@ -466,7 +466,7 @@ def _quiet_init(args: list[str] | None) -> None:
 
 
 def run_node(node_factory: Callable[[], Any], args: list[str] | None = None,
-             executor_factory: Callable[[], Any] = LoopExecutor) -> int:
+             executor_factory: Callable[[], Any] = make_executor) -> int:
     """Create the node, spin until SIGINT/SIGTERM or shutdown, clean up; return an exit status.
 
     ``node_factory`` makes one node, or a list of nodes to spin on one executor (a
@@ -474,7 +474,8 @@ def run_node(node_factory: Callable[[], Any], args: list[str] | None = None,
     with status 2 and one line on stderr (``error: ...``), the node never half-started:
     a start-up parameter the node refuses, a missing or malformed ``--params-file``, ROS
     arguments rcl refuses.  The executor is :class:`aqm_common.executor.LoopExecutor`
-    unless the node asks for another.  After the executor stops, each node's
+    unless the node asks for another (:func:`aqm_common.executor.make_executor`: rclpy's
+    ``SingleThreadedExecutor`` with ``AQM_EXECUTOR=rclpy``).  After the executor stops, each node's
     ``close()`` (if any) runs before it is destroyed.
     """
     argv = list(sys.argv if args is None else args)

@@ -44,19 +44,87 @@ def test_read_point_stamped_reads_rclpys_bytes(sec, nanosec, frame_id, x, y, z):
     assert [bits(v) for v in got[2:]] == [bits(v) for v in (x, y, z)]
 
 
-def test_our_bytes_are_rclpys_bytes_but_the_padding():
-    """Same length, same bytes wherever rclpy's are not padding (rmw leaves padding
-    uninitialised; ours is zero)."""
-    for frame_id in ("", "a", "ab", "abc", "abcd", "map"):
-        m = PointStamped()
-        m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = 7, 9, frame_id
-        m.point.x, m.point.y, m.point.z = 1.5, -2.0, math.inf
-        ours, theirs = cdr.point_stamped(7, 9, frame_id, 1.5, -2.0, math.inf), serialize(m)
-        assert len(ours) == len(theirs)
-        string_end = 4 + 12 + len(frame_id) + 1
-        doubles_at = len(theirs) - 24
-        assert ours[:string_end] == theirs[:string_end] and ours[doubles_at:] == theirs[doubles_at:]
-        assert set(ours[string_end:doubles_at]) <= {0}
+def padding(fields) -> list[int]:
+    """Positions (in the whole message, header included) of CDR's alignment padding for
+    ``fields`` in order: ("u8" | "i32" | "u32" | "f64", value) or ("str", text); an
+    independent walk of the layout (plain CDR: alignment counted after the 4-byte header)."""
+    size = {"u8": 1, "i32": 4, "u32": 4, "f64": 8, "str": 4}
+    pads, offset = [], 0
+    for kind, value in fields:
+        pad = -offset % size[kind]
+        pads += [4 + offset + i for i in range(pad)]
+        offset += pad + size[kind]
+        if kind == "str":
+            offset += len(value.encode()) + 1
+    return pads
+
+
+def same_but_padding(ours: bytes, theirs: bytes, pads: list[int]) -> None:
+    """Equal bytes everywhere but the padding; ours zero there.  rmw_fastrtps leaves its
+    padding bytes as its buffer had them (bytes of an earlier message: serialising the
+    same message twice can give different padding), so there equality cannot hold."""
+    assert len(ours) == len(theirs)
+    mask = bytearray(len(ours))
+    for i in pads:
+        mask[i] = 1
+    assert bytes(b for b, m in zip(ours, mask) if not m) == bytes(b for b, m in zip(theirs, mask) if not m)
+    assert all(ours[i] == 0 for i in pads)
+
+
+# edge values on purpose: empty and multi-byte strings, NaN, infinities, the largest stamps
+edge_secs = st.one_of(st.sampled_from([0, -1, 2**31 - 1, -2**31]), secs)
+edge_nanos = st.one_of(st.sampled_from([0, 999_999_999, 2**32 - 1]), nanos)
+edge_text = st.one_of(st.sampled_from(["", "a", "ab", "abc", "abcd", "µs", "\u00e9t\u00e9"]), text)
+edge_doubles = st.one_of(st.sampled_from([math.nan, -math.nan, math.inf, -math.inf, 0.0, -0.0, 5e-324]),
+                         doubles)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(edge_secs, edge_nanos, edge_text, edge_doubles, edge_doubles, edge_doubles)
+def test_point_stamped_bytes_are_rclpys(sec, nanosec, frame_id, x, y, z):
+    m = PointStamped()
+    m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
+    m.point.x, m.point.y, m.point.z = x, y, z
+    ours, theirs = cdr.point_stamped(sec, nanosec, frame_id, x, y, z), serialize(m)
+    same_but_padding(ours, theirs, padding([("i32", sec), ("u32", nanosec), ("str", frame_id),
+                                            ("f64", x), ("f64", y), ("f64", z)]))
+    # and both read back to the same fields, bit for bit
+    for data in (ours, theirs):
+        back = deserialize(data, PointStamped)
+        assert (back.header.stamp.sec, back.header.stamp.nanosec, back.header.frame_id) == (sec, nanosec,
+                                                                                             frame_id)
+        assert [bits(v) for v in (back.point.x, back.point.y, back.point.z)] == [bits(v) for v in (x, y, z)]
+        got = cdr.read_point_stamped(data)
+        assert got[:2] == (sec, nanosec) and [bits(v) for v in got[2:]] == [bits(v) for v in (x, y, z)]
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(edge_secs, edge_nanos)
+def test_clock_bytes_are_rclpys(sec, nanosec):
+    c = Clock()
+    c.clock.sec, c.clock.nanosec = sec, nanosec
+    assert cdr.clock(sec, nanosec) == serialize(c)         # no padding: every byte
+    back = deserialize(cdr.clock(sec, nanosec), Clock)
+    assert (back.clock.sec, back.clock.nanosec) == (sec, nanosec)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(edge_secs, edge_nanos, edge_text, st.integers(0, 255), edge_text, edge_text, edge_text,
+       st.lists(st.tuples(edge_text, st.one_of(edge_text, edge_doubles.map(repr))), max_size=30))
+def test_diagnostic_array_bytes_are_rclpys(sec, nanosec, frame_id, level, name, message, hardware_id,
+                                           values):
+    m = DiagnosticArray()
+    m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
+    m.status = [DiagnosticStatus(level=bytes([level]), name=name, message=message, hardware_id=hardware_id,
+                                 values=[KeyValue(key=k, value=v) for k, v in values])]
+    ours = cdr.diagnostic_array(sec, nanosec, frame_id, level, name, message, hardware_id, values)
+    fields = [("i32", sec), ("u32", nanosec), ("str", frame_id), ("u32", 1), ("u8", level), ("str", name),
+              ("str", message), ("str", hardware_id), ("u32", len(values))]
+    for k, v in values:
+        fields += [("str", k), ("str", v)]
+    same_but_padding(ours, serialize(m), padding(fields))
+    back = deserialize(ours, DiagnosticArray)
+    assert back == m
 
 
 def test_big_endian_point_stamped_is_read():
@@ -99,3 +167,30 @@ def test_diagnostic_array_has_rclpys_length():
     m.status = [DiagnosticStatus(level=b"\x01", name="aqm_plant", message="hi", hardware_id="aqm",
                                  values=[KeyValue(key=k, value=v) for k, v in values])]
     assert len(cdr.diagnostic_array(1, 0, "", 1, "aqm_plant", "hi", "aqm", values)) == len(serialize(m))
+
+
+def test_rclpy_backend_gives_the_same_messages():
+    """``AQM_CDR=rclpy`` (the benchmark's side by side) puts rclpy's serialisation behind
+    the same functions: the same fields read back; another value is refused by name."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from aqm_common import cdr\n"
+            "from rclpy.serialization import deserialize_message as d\n"
+            "from geometry_msgs.msg import PointStamped\n"
+            "from rosgraph_msgs.msg import Clock\n"
+            "b = cdr.point_stamped(3, 4, 'x', 1.5, float('nan'), -0.0)\n"
+            "assert cdr.point_stamped.__name__ == 'rclpy_point_stamped'\n"
+            "m = d(b, PointStamped)\n"
+            "assert (m.header.stamp.sec, m.header.frame_id, m.point.x) == (3, 'x', 1.5)\n"
+            "assert cdr.read_point_stamped(b)[:3] == (3, 4, 1.5)\n"
+            "assert d(cdr.clock(5, 6), Clock).clock.nanosec == 6\n"
+            "print(len(cdr.diagnostic_array(1, 2, '', 1, 'n', 'm', 'h', [('k', '0.5')])))\n")
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "AQM_CDR": "rclpy"},
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) == len(cdr.diagnostic_array(1, 2, "", 1, "n", "m", "h", [("k", "0.5")]))
+    bad = subprocess.run([sys.executable, "-c", "import aqm_common.cdr"], env={**os.environ, "AQM_CDR": "fast"},
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "AQM_CDR='fast'" in bad.stderr and "'rclpy'" in bad.stderr
