@@ -172,10 +172,10 @@ class Session:
         self._spin_error: BaseException | None = None
         self._finished: set = set()
         if single_process:
-            from aqm_common.executor import LoopExecutor
+            from aqm_common.executor import make_executor
             from aqm_common.ros import set_end_of_run
 
-            self.executor = LoopExecutor(context=self.ros.context)
+            self.executor = make_executor(context=self.ros.context, reentrant=True)
             set_end_of_run(self.ros.context, lambda node: self._finished.add(node))
             self._thread = threading.Thread(target=self._spin, name="aqm-stack", daemon=True)
             self._thread.start()
@@ -355,14 +355,20 @@ class StackRun:
             self._tuner_pushed.set()
 
     def _poll_telemetry(self) -> None:
-        """The plant's latest telemetry, as the recorder last saw it (simulated time, q, p)."""
+        """The plant's latest telemetry, as the recorder last saw it (q, p), and the simulated
+        time of its latest queue sample (every sample, also when the telemetry is decimated:
+        a lockstep event waits for the sample just before its time)."""
+        from aqm_common.ros import read_point_stamped
+
         msg = self.recorder.latest(self._telemetry_topic, self._diagnostic_type)
-        if msg is None:
-            return
-        v = diagnostic_values(msg)
-        self._t_sim = float(v.get("t", self._t_sim))
-        self._latest_q = float(v.get("q", math.nan))
-        self._latest_p = float(v.get("p", math.nan))
+        if msg is not None:
+            v = diagnostic_values(msg)
+            self._t_sim = max(self._t_sim, float(v.get("t", self._t_sim)))
+            self._latest_q = float(v.get("q", math.nan))
+            self._latest_p = float(v.get("p", math.nan))
+        data = self.recorder.latest_bytes(self._sample_topic)
+        if data is not None:
+            self._t_sim = max(self._t_sim, read_point_stamped(data)[0] * 1e-9)
 
     def retune(self, values: Mapping[str, float], timeout: float = 15.0) -> str:
         """Set N, C, Tp ... on the tuner; when accepted, wait until the new design is pushed.

@@ -298,6 +298,10 @@ class McapRecorder:
         data = self._latest.get(topic)
         return deserialize_message(data, msg_type) if data is not None else None
 
+    def latest_bytes(self, topic: str):
+        """The serialised bytes of the last message recorded on ``topic`` (None before the first)."""
+        return self._latest.get(topic)
+
     def bag_metadata(self) -> dict:
         """rosbag2's bag metadata of this recording (version 9), as its MCAP plugin writes
         it into the ``rosbag2`` metadata record (``metadata.yaml`` holds the same under
