@@ -28,8 +28,13 @@ T = 0.01          # sample period [s]
 BAND = 0.05 * Q0  # +-5 % of q0
 
 
-def run_stack(ros_env, out: Path, duration: float, events=(), overrides=None):
-    """Run the stack; return (trace, outcome, config) of the recording."""
+def run_stack(ros_env, out: Path, duration: float, events=(), overrides=None, single_process=False):
+    """Run the stack; return (trace, outcome, config) of the recording.
+
+    ``single_process``: the three nodes in the test's process on one executor (``aqm run
+    --single-process``): the same topics, services and trajectory bit for bit
+    (test_single_process.py), one process start-up and discovery instead of three, for
+    the tests whose subject is not the process topology."""
     over = {"aqm_plant": {"duration": duration, **(overrides or {}).get("aqm_plant", {})}}
     for node, vals in (overrides or {}).items():
         if node != "aqm_plant":
@@ -37,7 +42,7 @@ def run_stack(ros_env, out: Path, duration: float, events=(), overrides=None):
     config = load_stack_config(CONFIG, over)
     lines = []
     stack = StackRun(CONFIG, out, ros_env, overrides=over, events=list(events),
-                     duration=duration, log=lines.append)
+                     duration=duration, log=lines.append, single_process=single_process)
     outcome = stack.run()
     return trace_from_mcap(outcome.mcap), outcome, config
 
@@ -95,7 +100,7 @@ def test_retune_mid_run_changes_all_gains_on_one_sample_and_reconverges(ros_env,
     plant = {"scenario": "steps", "step_N_times": [15.0], "step_N_values": [60.0]}
     retune = {"N": 60.0, "C": 250.0, "Tp": 0.3}
     trace, outcome, config = run_stack(ros_env, tmp_path, 45.0, events=[retune_event(15.0, retune)],
-                                       overrides={"aqm_plant": plant})
+                                       overrides={"aqm_plant": plant}, single_process=True)
     assert outcome.events[0].outcome == "accepted"
     assert len(trace.designs) == 2
     first, second = (design_gains(d) for _, d in trace.designs)
@@ -123,7 +128,7 @@ def test_retune_mid_run_changes_all_gains_on_one_sample_and_reconverges(ros_env,
 def test_bad_retunes_are_refused_and_the_loop_is_undisturbed(ros_env, tmp_path):
     bad = [{"N": 0.0}, {"C": -1.0}, {"Tp": math.nan}, {"N": 2000.0, "C": 250.0, "Tp": 0.3}]
     events = [retune_event(12.0 + i, v) for i, v in enumerate(bad)]
-    trace, outcome, _ = run_stack(ros_env, tmp_path, 35.0, events=events)
+    trace, outcome, _ = run_stack(ros_env, tmp_path, 35.0, events=events, single_process=True)
     reasons = [e.outcome for e in outcome.events]
     assert all(r.startswith("refused: ") for r in reasons), reasons
     assert "N = 0.0" in reasons[0] and "> 0" in reasons[0]
