@@ -175,12 +175,18 @@ def main(argv=None) -> int:
                bench="tuner")
     exe = Path(sys.executable).with_name("aqm")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "aqm_bringup.cli"]
-    pwall = process_wall(cmd + ["design", "--json"], max(3, args.repeat // 2))
-    nwall = process_wall([sys.executable, "-c", "import numpy"], max(3, args.repeat // 2))
-    row("`aqm design --json` as a process", 0.5, pwall, float("nan"),
+    # interleaved: each run of the command next to a run of the reference (issue 19)
+    pw, nw = [], []
+    for _ in range(max(5, args.repeat // 2)):
+        pw.append(process_wall(cmd + ["design", "--json"], 1))
+        nw.append(process_wall([sys.executable, "-c", "import numpy"], 1))
+    pwall, nwall = statistics.median(pw), statistics.median(nw)
+    row("`aqm design --json` as a process", 0.3, pwall, float("nan"),
         "`python -c 'import numpy'`", nwall, float("nan"), "")
-    record("`aqm design --json` as a process", pwall, "s", 0.5,
-           reference="`python -c 'import numpy'`", reference_value=nwall, bench="tuner")
+    record("`aqm design --json` as a process", pwall, "s", 0.3,
+           reference="`python -c 'import numpy'`", reference_value=nwall, bench="tuner",
+           note=f"median of {len(pw)} runs interleaved with the reference ({min(pw):.3f}-{max(pw):.3f} s; "
+                f"reference {min(nw):.3f}-{max(nw):.3f} s)")
     md_wall, md_cpu, md = timed(lambda: design_module.max_decay(loop_model(*NOMINAL)), args.repeat)
     dwall, dcpu, dec = timed(lambda: design(*NOMINAL, decay=1.0), 3)
     row("max_decay (part of every design)", None, md_wall, md_cpu, "", 0.0, 0.0,
