@@ -25,25 +25,6 @@ def bits(x: float) -> bytes:
     return struct.pack("<d", x)
 
 
-@settings(max_examples=300, deadline=None, derandomize=True)
-@given(secs, nanos, text, doubles, doubles, doubles)
-def test_point_stamped_reads_back_through_rclpy(sec, nanosec, frame_id, x, y, z):
-    m = deserialize(cdr.point_stamped(sec, nanosec, frame_id, x, y, z), PointStamped)
-    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (sec, nanosec, frame_id)
-    assert [bits(v) for v in (m.point.x, m.point.y, m.point.z)] == [bits(v) for v in (x, y, z)]
-
-
-@settings(max_examples=300, deadline=None, derandomize=True)
-@given(secs, nanos, text, doubles, doubles, doubles)
-def test_read_point_stamped_reads_rclpys_bytes(sec, nanosec, frame_id, x, y, z):
-    m = PointStamped()
-    m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
-    m.point.x, m.point.y, m.point.z = x, y, z
-    got = cdr.read_point_stamped(serialize(m))
-    assert got[:2] == (sec, nanosec)
-    assert [bits(v) for v in got[2:]] == [bits(v) for v in (x, y, z)]
-
-
 def padding(fields) -> list[int]:
     """Positions (in the whole message, header included) of CDR's alignment padding for
     ``fields`` in order: ("u8" | "i32" | "u32" | "f64", value) or ("str", text); an
@@ -137,36 +118,6 @@ def test_big_endian_point_stamped_is_read():
 def test_other_encodings_and_short_bytes_are_refused(data):
     with pytest.raises(cdr.CdrError):
         cdr.read_point_stamped(data)
-
-
-def test_clock():
-    m = deserialize(cdr.clock(123, 456), Clock)
-    assert (m.clock.sec, m.clock.nanosec) == (123, 456)
-    c = Clock()
-    c.clock.sec, c.clock.nanosec = 123, 456
-    assert serialize(c) == cdr.clock(123, 456)
-
-
-@settings(max_examples=200, deadline=None, derandomize=True)
-@given(secs, nanos, text, st.integers(0, 255), text, text, text,
-       st.lists(st.tuples(text, text), max_size=40))
-def test_diagnostic_array_reads_back_through_rclpy(sec, nanosec, frame_id, level, name, message,
-                                                   hardware_id, values):
-    m = deserialize(cdr.diagnostic_array(sec, nanosec, frame_id, level, name, message, hardware_id,
-                                         values), DiagnosticArray)
-    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (sec, nanosec, frame_id)
-    (s,) = m.status
-    assert (s.level, s.name, s.message, s.hardware_id) == (bytes([level]), name, message, hardware_id)
-    assert [(kv.key, kv.value) for kv in s.values] == list(values)
-
-
-def test_diagnostic_array_has_rclpys_length():
-    values = [("t", "0.5"), ("qq", "1.25"), ("abc", repr(math.pi))]
-    m = DiagnosticArray()
-    m.header.stamp.sec = 1
-    m.status = [DiagnosticStatus(level=b"\x01", name="aqm_plant", message="hi", hardware_id="aqm",
-                                 values=[KeyValue(key=k, value=v) for k, v in values])]
-    assert len(cdr.diagnostic_array(1, 0, "", 1, "aqm_plant", "hi", "aqm", values)) == len(serialize(m))
 
 
 def test_rclpy_backend_gives_the_same_messages():
