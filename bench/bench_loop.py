@@ -323,7 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         loops[k] = []
     for r in range(args.loops_rounds if ks else 0):
         for k in (ks if r % 2 == 0 else ks[::-1]):
-            namespaces = [f"/router{i + 1}" for i in range(k)]
+            # (aqm run --loops 1 is the plain run: no namespace)
+            namespaces = [f"/router{i + 1}" for i in range(k)] if k > 1 else [""]
             loops[k].append(loop_run(tmp, args.loops_duration, ["--loops", str(k)], namespaces))
     if ks:
         print(f"\n`aqm run --loops K` ({args.loops_duration:g} simulated s per loop, {args.loops_rounds} "
