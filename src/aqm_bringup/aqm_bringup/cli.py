@@ -12,8 +12,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import re
 import sys
+
+# the design's linear algebra is on matrices of at most a few hundred rows: one BLAS
+# thread is as fast on an idle machine and does not spin against the other processes
+# on a loaded one (docs/performance.md); set before numpy is imported, a user's own
+# setting wins, and the node processes `aqm run` starts inherit it
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 #: verb -> (module, one-line help)
 VERBS = {
