@@ -25,6 +25,10 @@ from pathlib import Path
 import pytest
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# one BLAS thread, as `aqm` and the tuner node run (docs/performance.md: two threads make a
+# design several times slower on this kind of machine); set before numpy is imported, and
+# inherited by every node process a test starts; a setting of the caller's wins
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.pop("ROS_STATIC_PEERS", None)
 if not os.environ.get("ROS_LOG_DIR"):
     os.environ["ROS_LOG_DIR"] = tempfile.mkdtemp(prefix="aqm-test-roslog.")

@@ -58,6 +58,13 @@ discarded once the node closes.
 
 from __future__ import annotations
 
+import os
+
+# one BLAS thread unless the user says otherwise, before numpy is imported (`ros2 run`
+# starts this module first): a second thread makes a design several times slower and
+# spins against the loop's processes (docs/performance.md, as `aqm` sets it)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import contextlib
 import queue
 import threading
@@ -108,8 +115,9 @@ _OK, _WARN, _ERROR = 0, 1, 2
 
 
 class TunerNode(Node):
-    def __init__(self) -> None:
-        super().__init__(TUNER_NODE)
+    def __init__(self, **kwargs) -> None:
+        # kwargs: rclpy's Node options (context, cli_args, ...), for a composed stack
+        super().__init__(TUNER_NODE, **kwargs)
         self._closing = False
         self._running = False                   # past the start-up checks
         self._publish_lock = threading.Lock()   # one result message at a time, always the newest state
