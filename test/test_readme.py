@@ -13,9 +13,20 @@ README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 AQM = str(Path(sys.executable).parent / "aqm")
 
 
-def test_no_bumpless_claim_for_gain_changes():
-    """Gain changes step p by what the new gains imply and by Δp_ff until issue 17."""
-    assert "bumpless" not in README.lower().replace("not bumpless", "")
+def test_the_bumpless_claim_is_what_the_pid_does():
+    """Until issue 17 a gain change stepped p by the change of p_ff, and the README made no
+    bumpless claim; now it claims one, with its limit (the integral's), and the law keeps it:
+    p_ff and Kp pushed at a constant queue move p by Ki T e only, not by the 0.3 of p_ff."""
+    from aqm_pid_controller import make_law
+
+    text = " ".join(README.lower().split())
+    assert "bumpless" in text and "within the integral's limits" in text
+    law = make_law(dict(kp=3.8e-3, ki=1.5e-3, kd=2.1e-3, q_ref=100.0, p_ff=0.1))
+    for k in range(50):
+        law.update(1.0 + 0.01 * k, 104.0)
+    p_before = law.p
+    law.set_params({"p_ff": 0.4, "kp": 1.0e-3})
+    assert abs(law.update(1.5, 104.0) - p_before - 1.5e-3 * 0.01 * 4.0) < 1e-12
 
 
 def test_the_readme_metrics_block_is_what_the_loop_prints():

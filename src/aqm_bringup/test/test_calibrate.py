@@ -41,7 +41,7 @@ def test_a_fluid_plant_of_known_gain_is_calibrated_within_3_percent(tmp_path, ca
     assert cal.network == pytest.approx((40.0, 250.0, 0.3, 100.0), rel=1e-3) and cal.frequency_response.periods == 3
     assert cal.told == ((50.0, 300.0, 0.2, 100.0) if told else (40.0, 250.0, 0.3, 100.0))
     assert cal.version == 2 and cal.plant_network == (40.0, 250.0, 0.3)
-    assert cal.measured["keys"]["flows_seen"].startswith("N (") and cal.measured["keys"]["served"] == "published"
+    assert cal.measured["keys"]["flows_seen"] == "published" and cal.measured["keys"]["served"] == "published"
     assert (tmp_path / "cal.png").stat().st_size > 20_000         # the Bode figure beside it
 
 

@@ -46,8 +46,8 @@ class StartRecorder:
         self.reexec = []
         self.started = []
 
-    def start(self, args, config, retunes, domain, out):
-        assert out.is_dir()
+    def start(self, args, config, retunes, domain, out, loops=1):
+        assert out.is_dir() and loops == 1
         self.started.append((config, retunes, domain, out))
         return 0
 

@@ -458,9 +458,9 @@ def calibration_from_dict(doc: Any, source: str = "<dict>") -> Calibration:
             raise rd.fail(f"software.{k} = {_short(v)} has the wrong type: must be a string")
     # the network and its fluid operating point
     net = rd.get(doc, "network", "", dict)
-    from .params import TUNER_PARAMS
+    from .network_params import NETWORK_PARAMS
 
-    specs = {s.name: s for s in TUNER_PARAMS}
+    specs = {s.name: s for s in NETWORK_PARAMS}
     network = _network_values(rd, net, "network", specs)
     try:
         op = operating_point(*network)

@@ -22,6 +22,7 @@ from aqm_pid_controller.params import SPECS as _CONTROLLER_SPECS
 from .adapt import ADAPT_PARAMS, check_adapt_values
 from .cost import DEFAULT_W1, DEFAULT_W2
 from .linear_model import DOMAIN
+from .network_params import NETWORK_PARAMS
 from .noise import NOISE_RMS_MAX, NOISE_WEIGHT, NOISE_WEIGHT_MAX
 
 #: the controller's default derivative filter: the tuner designs for what the controller runs
@@ -36,19 +37,11 @@ DESIGN_KEYS = ("N", "C", "Tp", "q0", "coefficients", "w1_num", "w1_den", "w2_num
 
 _D = DOMAIN
 _CMAX = _D.weight_coefficient_max
-_DOMAIN_NOTE = " (design domain: R0 = q0/C + Tp in [%g, %g] s, W0 = R0 C/N <= %g packets)" % (
-    _D.R0_min, _D.R0_max, _D.W0_max)
 _WEIGHT_NOTE = (f"descending powers of s; coefficients in [-{_CMAX:g}, {_CMAX:g}], corner "
                 f"frequencies in [{_D.corner_min:g}, {_D.corner_max:g}] rad/s (the design domain)")
 
 TUNER_PARAMS = [
-    ParamSpec("N", 50.0, "nominal number of TCP flows the design is for" + _DOMAIN_NOTE, "flows",
-              min=0.0, min_exclusive=True),
-    ParamSpec("C", 300.0, "nominal link capacity" + _DOMAIN_NOTE, "packets/s", min=0.0,
-              min_exclusive=True),
-    ParamSpec("Tp", 0.2, "nominal propagation delay" + _DOMAIN_NOTE, "s", min=0.0),
-    ParamSpec("q0", 100.0, "desired queue length (operating point; pushed as the controller's "
-              "q_ref)" + _DOMAIN_NOTE, "packets", min=0.0, min_exclusive=True),
+    *NETWORK_PARAMS,
     ParamSpec("coefficients", "derived", "plant coefficient convention: 'derived' (exact "
               "linearisation, W0*R0^2 s^3) or 'paper' (the paper's numeric B(s), W0*R0 s^3)",
               choices=("derived", "paper")),
