@@ -67,6 +67,14 @@ def test_bad_input_is_refused_before_anything_starts(tmp_path, bad_files, args, 
         assert out.stdout == "" and not out_dir.exists(), "something started or was written"
 
 
+def test_run_adapt_is_one_loop(tmp_path):
+    """A self-tuning lockstep run holds its plant at the tuner's decisions: one loop only."""
+    out_dir = tmp_path / "out"
+    out = aqm(["run", "--adapt", "--loops", "2", "--out", str(out_dir)])
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert "--loops = 2 with the tuner's adapt = true" in out.stderr and not out_dir.exists()
+
+
 def test_run_retune_flags_need_a_time(tmp_path):
     out = aqm(["run", "--N", "60", "--out", str(tmp_path)])
     assert out.returncode == 2 and "--retune-at" in out.stderr
