@@ -29,6 +29,7 @@ from aqm_common.params import ParameterError
 from aqm_common.timeutil import sec_to_ns
 
 from . import linux_net
+from .packet import check_real_network_values
 from .linux_net import CMD_SET_P, CMD_SET_RATE, CMD_SET_TP, Network, NetworkError, Sample
 
 __all__ = ["LinuxModel", "LinuxUnavailable", "TCP_VARIANTS", "C_MAX", "check_linux_values",
@@ -70,12 +71,7 @@ def check_linux_values(values: Mapping[str, Any]) -> None:
         raise ParameterError(f"pause_at = {values['pause_at']!r} s: the Linux plant cannot pause once it runs "
                              "(its flows are the kernel's, on the wall clock); pause_at must be 0 with "
                              "model = linux")
-    if values["q_init"] != 0.0:
-        raise ParameterError(f"q_init = {values['q_init']!r} packets: the Linux plant starts with an empty "
-                             "queue (q_init must be 0 with model = linux)")
-    if values["Tp_spread"] != 0.0:
-        raise ParameterError(f"Tp_spread = {values['Tp_spread']!r} s: the Linux plant sends every flow over "
-                             "one path (Tp_spread must be 0 with model = linux)")
+    check_real_network_values(values, "the Linux plant", "linux")
     if values["buffer"] < 1.0:
         raise ParameterError(f"buffer = {values['buffer']!r} packets: the Linux plant needs at least 1")
     cs = [("C", values["C"])] + [(f"step_C_values[{i}]", c) for i, c in enumerate(values["step_C_values"])

@@ -51,17 +51,26 @@ def mss_of(packet_size: int) -> int:
     return int(packet_size) - HEADER_BYTES
 
 
+def check_real_network_values(values: Mapping[str, Any], who: str, model: str) -> None:
+    """What a plant of real TCP flows (``model`` = packet or linux; ``who`` names it in the
+    message) cannot do: start with a queue, or send the flows over different paths.
+
+    Raises :class:`ParameterError` naming the value.
+    """
+    if values["q_init"] != 0.0:
+        raise ParameterError(f"q_init = {values['q_init']!r} packets: {who} starts with an empty queue "
+                             f"(q_init must be 0 with model = {model})")
+    if values["Tp_spread"] != 0.0:
+        raise ParameterError(f"Tp_spread = {values['Tp_spread']!r} s: {who} sends every flow over one "
+                             f"path (Tp_spread must be 0 with model = {model})")
+
+
 def check_packet_values(values: Mapping[str, Any]) -> None:
     """The rules a plant parameter set must follow for ``model = packet`` (cheap: no ns-3).
 
     Raises :class:`ParameterError` naming the value.
     """
-    if values["q_init"] != 0.0:
-        raise ParameterError(f"q_init = {values['q_init']!r} packets: the packet model starts with an "
-                             "empty queue (q_init must be 0 with model = packet)")
-    if values["Tp_spread"] != 0.0:
-        raise ParameterError(f"Tp_spread = {values['Tp_spread']!r} s: the packet model sends every flow "
-                             "over one path (Tp_spread must be 0 with model = packet)")
+    check_real_network_values(values, "the packet model", "packet")
     if values["buffer"] < 2.0:
         raise ParameterError(f"buffer = {values['buffer']!r} packets: the packet model needs at least 2 "
                              "(a queue disc of buffer - 1 packets and a one-packet device queue)")

@@ -94,7 +94,8 @@ OBSERVATION_KEYS = (
     ObservationKey("drops", "packets", "counter",
                    "packets the router dropped (early drops and overflow)", "fluid, flows, packet"),
     ObservationKey("flows_seen", "flows", "instant",
-                   "distinct flows (5-tuples) with a packet arriving in the last flows_window s",
+                   "flows open at the router now (5-tuples from their first packet to their FIN or "
+                   "RST, or until silent flows_window s)",
                    ""),
     ObservationKey("rtt_samples", "count", "counter",
                    "passive RTT samples taken (one per acknowledged segment a TCP-timestamp "
