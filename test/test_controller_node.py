@@ -432,6 +432,35 @@ def test_restarted_controller_takes_over_from_the_plant_p_in_force(ros_env, tmp_
                           in node.output(), ANSWER)
 
 
+def test_a_sample_before_the_plants_telemetry_waits_for_the_take_over(ros_env, tmp_path):
+    """Issue 18: discovery can deliver a running plant's samples before its telemetry; the
+    controller leaves them unanswered (the plant keeps its p) until the telemetry comes, then
+    takes over from the p in force (not from the zero state)."""
+    params = {**ACTIVE, "q_ref": 100.0, "takeover_wait": 30.0}
+    t0 = 1500 * PERIOD_NS
+    samples = [(t0 + k * PERIOD_NS, 80.0 + k) for k in range(20)]
+    want, _ = pure(params, samples[3:], take_over=0.104)
+    with with_scripted_plant(ros_env, tmp_path, params, 0.104, 1500) as (plant, node):
+        for t_ns, q in samples[:3]:          # the samples alone: no answer
+            Loop.send(plant, t_ns, q)
+            assert not plant.wait_marks(1, timeout=0.6)
+        # the controller made its telemetry subscription again (waiting > 1 s); the plant's
+        # telemetry goes on (as a running plant's does) until that is matched
+        assert wait_until(lambda: "subscribing again" in node.output(), ANSWER)
+        for _ in range(40):
+            plant.telemetry.publish(samples[2][0], {"p": 0.104, "samples": 1503.0})
+            time.sleep(0.05)
+        plant.exchange(samples[3:], node)
+        assert [p for _, p in plant.marks] == want and want[0] == 0.104
+        assert [t for t, _ in plant.marks] == [t for t, _ in samples[3:]]
+        assert wait_until(lambda: len(plant.states()) >= len(samples) - 3, ANSWER)
+        assert plant.states()[-1]["takeover_held"] == 3.0
+        assert plant.states()[-1]["takeover_p"] == 0.104
+        assert wait_until(lambda: "joined a running loop (first sample at t = 15.0 s)" in node.output(),
+                          ANSWER)
+        assert "(3 samples unanswered until its telemetry came)" in node.output()
+
+
 def test_fresh_loop_starts_from_zero_state(ros_env, tmp_path):
     """The plant's first sample (telemetry samples = 1): nothing to take over, as today."""
     params = dict(ACTIVE)

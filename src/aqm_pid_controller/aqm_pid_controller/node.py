@@ -23,7 +23,10 @@ docs/interfaces.md, details: docs/controller.md):
 - publishes the state on ``~/state`` (diagnostic_msgs/DiagnosticArray) after
   every ``state_decimation``-th answer;
 - until the first valid sample is answered, subscribes the plant's telemetry
-  (``plant_telemetry_topic``) to take over from the p in force;
+  (``plant_telemetry_topic``) to take over from the p in force; a first sample
+  stamped after t = 0 (a running loop) that comes before any telemetry is left
+  unanswered, and so are the next, for up to ``takeover_wait`` (discovery
+  matches the two topics in either order);
 - a timer on the node clock (sim time under ``use_sim_time``) runs the stale
   check; when the fail-safe starts, its p is published once on
   ``mark_probability``, stamped with the node clock;
@@ -60,6 +63,9 @@ __all__ = ["ControllerNode", "main"]
 STALE_CHECKS_PER_TIMEOUT = 4
 #: [wall s] at most one warning about another publisher's samples per period
 FOREIGN_WARN_PERIOD = 5.0
+#: [wall s] a take-over that waits this long for the plant's telemetry makes its subscription
+#: again (then after twice as long, ...)
+TELEMETRY_RESUBSCRIBE = 1.0
 
 
 class ControllerNode(Node):
@@ -77,12 +83,16 @@ class ControllerNode(Node):
         #: node clock [ns] at the zero-stamped sample that began a run (None: none pending)
         self._zero_base_ns: int | None = None
         self._telemetry_sub = None
+        #: [wall s, perf_counter] when the telemetry subscription was (re)made, and how long a
+        #: take-over waits for it before it is made again (doubled each time: a match that
+        #: takes longer must not be cut short again and again)
+        self._telemetry_made = 0.0
+        self._telemetry_retry = TELEMETRY_RESUBSCRIBE
         topic = self.params["plant_telemetry_topic"]
         if topic:
             # created before the queue subscription: when both are ready in one wake-up,
             # the executor takes the telemetry first
-            self._telemetry_sub = self.create_subscription(DiagnosticArray, topic,
-                                                           self._on_telemetry, qos)
+            self._subscribe_telemetry()
         # the samples and answers as their CDR bytes (aqm_common.cdr: rclpy's message objects
         # cost more than the sends themselves)
         self._sub = create_subscription_with_publisher_gid(self, PointStamped, QUEUE_TOPIC,
@@ -112,10 +122,25 @@ class ControllerNode(Node):
             self._zero_base_ns = None
         sup = self.sup
         failsafe = sup.failsafe
+        telemetry = self._telemetry_sub
         p = sup.answer(t, q, info.get("publication_sequence_number"),
-                       info.get("publisher_gid"), received, sojourn, served)
-        if p is None:     # another publisher's sample: counted, not answered
-            self._warn_foreign(info.get("publisher_gid"), received)
+                       info.get("publisher_gid"), received, sojourn, served,
+                       telemetry is not None and telemetry.get_publisher_count() > 0)
+        if p is None:
+            if sup.awaiting_takeover:     # joined a running loop: the plant keeps its p meanwhile
+                if sup.takeover_held == 1:
+                    self.get_logger().info(
+                        f"joined a running loop (first sample at t = {t!r} s): waiting up to "
+                        f"takeover_wait = {sup.takeover_wait!r} s for the p in force on "
+                        f"{telemetry.topic_name} before the first answer")
+                elif received - self._telemetry_made > self._telemetry_retry:
+                    self.get_logger().info(
+                        f"no telemetry on {telemetry.topic_name} {self._telemetry_retry:g} s "
+                        "after subscribing: subscribing again (a fresh announcement)")
+                    self._telemetry_retry *= 2.0
+                    self._subscribe_telemetry()
+            else:         # another publisher's sample: counted, not answered
+                self._warn_foreign(info.get("publisher_gid"), received)
             return
         self._publish(stamp_ns, p)
         # everything below comes after the answer is out; the arrival on the node clock, unless
@@ -180,13 +205,32 @@ class ControllerNode(Node):
             self._state_pub.publish(stamp_ns, sup.state(), self.law.name)
 
     # ----------------------------------------------------------------- take-over
+    def _subscribe_telemetry(self) -> None:
+        """(Re)make the telemetry subscription.  Made again while a take-over waits: the plant's
+        samples reach us but its telemetry does not, i.e. the plant has not matched our reader
+        (its announcement went out before discovery had matched the two participants and waits
+        for a heartbeat); a new reader is announced to a participant already matched."""
+        if self._telemetry_sub is not None:
+            self.destroy_subscription(self._telemetry_sub)
+        self._telemetry_sub = self.create_subscription(
+            DiagnosticArray, self.params["plant_telemetry_topic"], self._on_telemetry, loop_qos())
+        self._telemetry_made = time.perf_counter()
+
     def _on_telemetry(self, msg: DiagnosticArray) -> None:
         self.sup.offer_takeover(diagnostic_values(msg))
 
     def _end_takeover(self) -> None:
-        p = self.sup.takeover_p
+        sup = self.sup
+        p = sup.takeover_p
         if not math.isnan(p):
-            self.get_logger().info(f"took over from the plant's p in force, p = {p!r}")
+            self.get_logger().info(f"took over from the plant's p in force, p = {p!r}"
+                                   + (f" ({sup.takeover_held} samples unanswered until its "
+                                      "telemetry came)" if sup.takeover_held else ""))
+        elif sup.takeover_waited_in_vain:
+            self.get_logger().warning(
+                f"no telemetry from the plant on {self._telemetry_sub.topic_name} within "
+                f"takeover_wait = {sup.takeover_wait!r} s ({sup.takeover_held} samples "
+                "unanswered): started from the zero state")
         self.destroy_subscription(self._telemetry_sub)
         self._telemetry_sub = None
 

@@ -100,6 +100,13 @@ SPECS = [
               "resolved in the controller's namespace); a controller that starts while a loop "
               "runs takes over from the p in force there, bumplessly ('': start from zero "
               "state)", read_only=True),
+    ParamSpec("takeover_wait", 5.0, "a controller that starts while a loop runs (its first sample "
+              "stamped after t = 0) and has not yet heard the plant's telemetry leaves its first "
+              "samples unanswered for up to this long, so that the plant keeps its p until the "
+              "take-over (discovery matches telemetry and samples in either order, one of them up "
+              "to a writer's heartbeat, 3 s, late); then "
+              "it starts from the zero state (0: no wait)", unit="s (wall)", min=0.0,
+              max=TIME_LIMIT),
     ParamSpec("design_network", [0.0, 0.0, 0.0, 0.0], "the network the gains were designed for, "
               "[N, C, Tp, q0] (flows, packets/s, s, packets): the tuner sets it with the gains, and a "
               "restarted tuner adopts it instead of overwriting a run-time retune (all 0: not "

@@ -124,6 +124,12 @@ class LawSupervisor:
         self._valid = False
         self._offered: float | None = None
         self._takeover_open = True
+        #: [wall s] until when the first samples wait for the plant's telemetry (None: not waiting)
+        self._takeover_deadline: float | None = None
+        #: samples left unanswered while waiting for the take-over (state ``takeover_held``)
+        self.takeover_held = 0
+        self.awaiting_takeover = False
+        self._telemetry_heard = False
         self._answers = 0
         self._configure()
 
@@ -136,6 +142,7 @@ class LawSupervisor:
             streams.stale_timeout = self.stale_timeout
         self.failsafe_value = v["failsafe_p"] if v["failsafe"] == "value" else None
         self.state_decimation = v["state_decimation"]
+        self.takeover_wait = v["takeover_wait"]
 
     def set_params(self, changed: Mapping[str, Any]) -> None:
         """The law's :meth:`~Law.set_params` (all or nothing), then this side's values.
@@ -148,7 +155,7 @@ class LawSupervisor:
     # ----------------------------------------------------------------- one sample
     def answer(self, t: float, q: float, sequence: int | None = None, publisher: Any = None,
                now: float = 0.0, sojourn: float | None = None,
-               served: float | None = None) -> float | None:
+               served: float | None = None, telemetry_expected: bool = False) -> float | None:
         """The answer to the queue sample q [packets] stamped t [s]: p in [p_min, p_max], or None.
 
         ``publisher``: the sample's publisher (its GID; None when unknown),
@@ -158,7 +165,14 @@ class LawSupervisor:
         ``sojourn`` [s] and ``served`` [packets]: the plant's measurements with the
         sample (``queue_length`` ``point.y`` and ``point.z``), for :meth:`Law.update`.
         The :class:`~aqm_pid_controller.streams.StreamLock` judges it first: None
-        for another publisher's sample (it is not to be answered); the held p
+        for another publisher's sample (it is not to be answered); None too
+        (:attr:`awaiting_takeover` true) while a controller that joined a
+        running loop waits for the p in force: the law's first sample is
+        stamped after t = 0, no telemetry was heard yet, the node expects
+        some (``telemetry_expected``: a plant publishes it) and less than
+        ``takeover_wait`` has passed on ``now``'s clock since the first such
+        sample (the plant keeps its p meanwhile; afterwards the law starts from
+        the zero state); the held p
         for a discontinuity of the locked stream that has not yet persisted;
         otherwise the law's answer.  An invalid sample is answered with the
         held p (the fail-safe value while the fail-safe is active); a valid one
@@ -167,11 +181,18 @@ class LawSupervisor:
         if sequence == SEQUENCE_UNSUPPORTED:
             sequence = None
         law = self.law
+        self.awaiting_takeover = False
         verdict = self.streams.judge(publisher, t, law.admissible(t, q), now, sequence)
         if verdict != ACCEPT:
             self._valid = False
             return None if verdict == FOREIGN else self.p
         first = self._takeover_open and law.samples == 0
+        self.awaiting_takeover = (first and not self._telemetry_heard and telemetry_expected
+                                  and t > 0.0 and self._wait_for_takeover(now))
+        if self.awaiting_takeover:
+            self.takeover_held += 1
+            self._valid = False
+            return None
         if first and self._offered is not None:
             law.take_over(self._offered)
         p = law.update(t, q, sojourn, served)
@@ -186,6 +207,16 @@ class LawSupervisor:
             self._failsafe = False
             return p
         return self.p
+
+    def _wait_for_takeover(self, now: float) -> bool:
+        if self._takeover_deadline is None:
+            self._takeover_deadline = now + self.takeover_wait
+        return now < self._takeover_deadline
+
+    @property
+    def takeover_waited_in_vain(self) -> bool:
+        """The first samples waited ``takeover_wait`` for the plant's telemetry and none came."""
+        return self._takeover_deadline is not None and not self._telemetry_heard
 
     @property
     def lost_samples(self) -> int:
@@ -253,6 +284,7 @@ class LawSupervisor:
         """
         if not self._takeover_open:
             return
+        self._telemetry_heard = True      # whatever it says: no need to wait for it (answer())
         p = telemetry.get("p")
         if not isinstance(p, float) or not 0.0 <= p <= 1.0:
             return
@@ -279,4 +311,4 @@ class LawSupervisor:
                 "latency_max": lat["max"], "failsafe": 1.0 if self._failsafe else 0.0,
                 "failsafe_entries": float(self.failsafe_entries),
                 "lost_samples": float(self.streams.lost_samples), **self.streams.state(),
-                "takeover_p": self.takeover_p}
+                "takeover_p": self.takeover_p, "takeover_held": float(self.takeover_held)}

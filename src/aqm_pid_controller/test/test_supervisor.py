@@ -206,6 +206,66 @@ def test_take_over_only_at_the_very_first_sample():
     assert sup.law.resets == 1
 
 
+def test_a_controller_joining_a_running_loop_waits_for_the_p_in_force():
+    """The first samples (stamped after t = 0) come before the plant's telemetry: they are left
+    unanswered (the plant keeps its p) until the telemetry gives the p in force."""
+    sup = supervised({"kp": 2e-3, "ki": 1e-3, "kd": 0.0, "takeover_wait": 2.0})
+    # wall clock [s] of each arrival: the first at 100.0, the plant's next samples 1 s apart
+    assert sup.answer(31.07, 120.0, now=100.0, telemetry_expected=True) is None
+    assert sup.awaiting_takeover and sup.takeover_open and sup.law.samples == 0
+    assert sup.answer(31.08, 121.0, now=101.0, telemetry_expected=True) is None
+    sup.offer_takeover({"p": 0.1045, "samples": 3110.0})
+    assert sup.answer(31.09, 122.0, now=101.9, telemetry_expected=True) == 0.1045
+    assert not sup.awaiting_takeover and not sup.takeover_open and not sup.takeover_waited_in_vain
+    state = sup.state()
+    assert state["takeover_p"] == 0.1045 and state["takeover_held"] == 2.0
+    law = make_law({"kp": 2e-3, "ki": 1e-3, "kd": 0.0})
+    law.take_over(0.1045)
+    want = [law.update(31.09 + 0.01 * k, 122.0 + k) for k in range(10)]
+    assert [0.1045] + [sup.answer(31.09 + 0.01 * k, 122.0 + k, now=102.0 + k, telemetry_expected=True)
+                       for k in range(1, 10)] == want
+
+
+def test_the_wait_for_the_p_in_force_ends_after_takeover_wait():
+    sup = supervised({"kp": 2e-3, "ki": 1e-3, "kd": 0.0, "takeover_wait": 2.0})
+    fresh = make_law({"kp": 2e-3, "ki": 1e-3, "kd": 0.0})
+    got = [sup.answer(31.0 + 0.01 * k, 120.0, now=100.0 + 0.75 * k, telemetry_expected=True)
+           for k in range(4)]                          # arrivals 0, 0.75, 1.5, 2.25 s after the first
+    assert got[:3] == [None] * 3 and got[3] == fresh.update(31.03, 120.0)
+    assert sup.takeover_waited_in_vain and sup.state()["takeover_held"] == 3.0
+    assert math.isnan(sup.state()["takeover_p"])
+
+
+@pytest.mark.parametrize("t0, expected, wait", [(0.0, True, 2.0),    # a fresh loop's sample 0
+                                                (31.0, False, 2.0),  # no plant telemetry at all
+                                                (31.0, True, 0.0)])  # waiting switched off
+def test_no_wait_for_a_fresh_loop_without_telemetry_or_with_takeover_wait_0(t0, expected, wait):
+    sup = supervised({**ACTIVE, "takeover_wait": wait})
+    fresh = make_law(ACTIVE)
+    assert sup.answer(t0, 120.0, now=5.0, telemetry_expected=expected) == fresh.update(t0, 120.0)
+    assert sup.state()["takeover_held"] == 0.0 and not sup.takeover_open
+
+
+def test_telemetry_that_offers_nothing_ends_the_wait_too():
+    """A fresh loop's telemetry (samples = 1) or one without a usable p: heard, nothing to take
+    over, so the first sample is answered from the zero state at once."""
+    sup = supervised({**ACTIVE, "takeover_wait": 2.0})
+    sup.offer_takeover({"p": 0.0, "samples": 1.0})
+    fresh = make_law(ACTIVE)
+    assert sup.answer(31.0, 120.0, now=5.0, telemetry_expected=True) == fresh.update(31.0, 120.0)
+    assert sup.takeover_held == 0 and not sup.takeover_waited_in_vain
+
+
+def test_takeover_wait_is_refused_outside_its_range():
+    from aqm_common.params import ParameterError
+    from aqm_pid_controller.params import SPECS
+
+    spec = {s.name: s for s in SPECS}["takeover_wait"]
+    assert (spec.default, spec.min, spec.max) == (5.0, 0.0, 3600.0)
+    with pytest.raises(ParameterError, match=r"takeover_wait = -1.0 is out of range: must be in \[0, 3600\]"):
+        supervised({"takeover_wait": -1.0})
+
+
 # ------------------------------------------------------------------ decimation
 @pytest.mark.parametrize("n, due", [(1, [True] * 7), (3, [True, False, False, True, False, False, True])])
 def test_state_decimation(n, due):
