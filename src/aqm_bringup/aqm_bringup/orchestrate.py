@@ -322,6 +322,9 @@ class StackRun:
         self._own_session = session is None
         self.mcap = self.out_dir / "run.mcap" if session is None else session.recorder.path
         self._t_sim = 0.0
+        #: the simulated time [s] of the plant's latest telemetry (None: none yet)
+        self._t_telemetry: float | None = None
+        self._stamp_window = (self._telemetry_decimation() + 1) * sample_period
         self._last_progress_wall = 0.0
         self._tuner_pushed = threading.Event()
         self._generation = (0.0, 0.0)   # the tuner's latest (generation, pushed)
@@ -367,21 +370,43 @@ class StackRun:
         if v.get("pushed") == 1.0:
             self._tuner_pushed.set()
 
+    def _telemetry_decimation(self) -> int:
+        from .stack_config import load_stack_config
+
+        try:
+            return int(load_stack_config(self.config_path, self.overrides).plant
+                       .get("telemetry_decimation", 1))
+        except Exception:    # the nodes will say what is wrong with the config
+            return 1
+
     def _poll_telemetry(self) -> None:
         """The plant's latest telemetry, as the recorder last saw it (q, p), and the simulated
         time of its latest queue sample (every sample, also when the telemetry is decimated:
-        a lockstep event waits for the sample just before its time)."""
+        a lockstep event waits for the sample just before its time).
+
+        Only the plant publishes the telemetry; anyone can publish on the queue topic, so a
+        queue stamp counts only within ``telemetry_decimation`` samples after the telemetry's
+        time: a stray stamped 10 s ahead (issue 18's probe) made every later event fire at once.
+        The time goes back only with the telemetry's, i.e. when the plant was restarted.
+        """
         from aqm_common.ros import read_point_stamped
 
         msg = self.recorder.latest(self._telemetry_topic, self._diagnostic_type)
         if msg is not None:
             v = diagnostic_values(msg)
-            self._t_sim = max(self._t_sim, float(v.get("t", self._t_sim)))
+            t = float(v.get("t", math.nan))
+            if math.isfinite(t):
+                if self._t_telemetry is not None and t < self._t_telemetry:
+                    self._t_sim = t       # a restarted plant: its simulated time starts again
+                self._t_telemetry = t
+                self._t_sim = max(self._t_sim, t)
             self._latest_q = float(v.get("q", math.nan))
             self._latest_p = float(v.get("p", math.nan))
         data = self.recorder.latest_bytes(self._sample_topic)
-        if data is not None:
-            self._t_sim = max(self._t_sim, read_point_stamped(data)[0] * 1e-9)
+        if data is not None and self._t_telemetry is not None:
+            t = read_point_stamped(data)[0] * 1e-9
+            if self._t_telemetry <= t <= self._t_telemetry + self._stamp_window:
+                self._t_sim = max(self._t_sim, t)
 
     def retune(self, values: Mapping[str, float], timeout: float = 15.0) -> str:
         """Set N, C, Tp ... on the tuner; when accepted, wait until the new design is pushed.

@@ -112,7 +112,9 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
     generations: set = set()
     counts: dict[str, int] = {}
     last_clock = math.nan
-    for topic, _log_ns, msg in read_mcap(path):
+    #: where each stamp's queue messages came in the log: [(position, q)], the first first
+    queue_at: dict[int, list[tuple[int, float]]] = {}
+    for i, (topic, _log_ns, msg) in enumerate(read_mcap(path)):
         counts[topic] = counts.get(topic, 0) + 1
         if topic == t_clock:
             last_clock = ns_to_sec(int(msg.clock.sec) * 1_000_000_000 + int(msg.clock.nanosec))
@@ -120,6 +122,7 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
             k = stamp(msg)
             if k not in queue:
                 order.append(k)
+            queue_at.setdefault(k, []).append((i, float(msg.point.x)))
             queue[k] = float(msg.point.x)
         elif topic == t_mark:
             marks[stamp(msg)] = float(msg.point.x)
@@ -138,6 +141,17 @@ def trace_from_mcap(path, namespace: str = "") -> Trace:
                 whys.append(str(v.get("why", "")))
         elif topic == t_estimate:
             estimates[stamp(msg)] = diagnostic_values(msg)
+    # the rows in the plant's order: a stamp seen more than once on the topic (a stray stamped
+    # like one of the plant's samples, before or after it) is placed where the message with the
+    # plant's q (its telemetry's) came, else where the first came
+    def place(k: int) -> int:
+        seen = queue_at[k]
+        q_plant = tel.get(k, {}).get("q")
+        if len(seen) > 1 and q_plant is not None:
+            return next((i for i, q in seen if q == q_plant), seen[0][0])
+        return seen[0][0]
+
+    order.sort(key=place)
     rows = []
     for k in order:
         if tel and k not in tel and k not in marks:
