@@ -55,12 +55,17 @@ class Probe:
             if time.monotonic() > deadline:
                 return "not matched"
             time.sleep(0.01)
+        from rclpy.duration import Duration
+
         msg = self._type()
         msg.header.stamp = time_msg(sec_to_ns(stamp))
         msg.point.x = q
         self.pub.publish(msg)
         self.sent.append((label, stamp))
-        return f"sent {label} (stamp {stamp!r} s)"
+        # matched here is not yet matched at the reader: a sample sent in between is repaired
+        # at the writer's next heartbeat (3 s), so wait until the readers have it (the loop runs on)
+        acked = self.pub.wait_for_all_acked(Duration(seconds=timeout))
+        return f"sent {label} (stamp {stamp!r} s), " + ("acknowledged" if acked else "not acknowledged")
 
     def close(self) -> None:
         self.bg.close()
@@ -74,7 +79,7 @@ def stray_events(probe: Probe, times) -> list[Event]:
 
 
 def test_strays_from_another_node_leave_the_lockstep_run_unchanged(ros_env, tmp_path):
-    duration = 20.0
+    duration = 60.0       # the strays at 12-16 s, acknowledged (up to a heartbeat) well before the end
     over = {"aqm_plant": {"duration": duration}}
     probe = Probe(int(ros_env["ROS_DOMAIN_ID"]))
     try:
@@ -83,7 +88,8 @@ def test_strays_from_another_node_leave_the_lockstep_run_unchanged(ros_env, tmp_
         outcome = run.run()
     finally:
         probe.close()
-    assert [e.outcome.split(" ")[0] for e in outcome.events] == ["sent"] * 3, outcome.events
+    assert all(e.outcome.startswith("sent") and e.outcome.endswith(", acknowledged")
+               for e in outcome.events), [e.outcome for e in outcome.events]
     trace = trace_from_mcap(outcome.mcap)
     n = int(round(duration / T))
     ref = simulate(load_stack_config(CONFIG, over)).trace
@@ -201,6 +207,35 @@ def stall(node: str, seconds: float):
     return action
 
 
+def noting_when_done(event: Event, done: dict) -> Event:
+    """``event``; ``done["at"]``: the wall clock (epoch s, as the nodes' logs) when it returned."""
+    def action(run) -> str:
+        outcome = event.action(run)
+        done["at"] = time.time()
+        return outcome
+    return Event(event.at, event.label, action)
+
+
+def repush_awaited(at: float, repush: dict) -> Event:
+    """At ``at`` (the plant paused): wait until the tuner's log says it pushed to the controller
+    restarted at ``repush["at"]``; ``repush["wall"]``: how long after that restart [s]."""
+    import re
+
+    line = re.compile(r"^\[INFO\] \[(\d+\.\d+)\] \[aqm_tuner\]: pushed generation ")
+
+    def action(run) -> str:
+        log = run.procs["aqm_tuner"].log_path
+        while time.time() - repush["at"] < 30.0:
+            stamps = [float(m.group(1)) for m in map(line.match, log.read_text().splitlines()) if m]
+            later = [s for s in stamps if s >= repush["at"]]
+            if later:
+                repush["wall"] = later[0] - repush["at"]
+                return f"re-pushed {repush['wall']:.1f} s after the restart"
+            time.sleep(0.05)
+        return "not re-pushed within 30 s of the restart"
+    return Event(at, "the tuner's re-push", action, pause=True)
+
+
 def segments(mcap):
     """The recording in log order, split at the plant's restart: per plant run, the telemetry
     and the controller states as lists of key/value dicts (with their stamps)."""
@@ -227,11 +262,6 @@ def column(rows, key):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("AQM_FAULT_SEQUENCE") != "1",
-                    reason="flaky since the self-tuning merge (2 of 3 runs fail on an idle machine: the "
-                           "restarted controller often hears no plant telemetry before its first sample, "
-                           "so no take-over; the tuner's re-push measured in simulated time): "
-                           "AQM_FAULT_SEQUENCE=1 runs it")
 def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
     """Issue 18's live fault sequence as one integration test on a lockstep loop: every fault
     the probe tried, in one run, and the recording read back."""
@@ -239,8 +269,15 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
     from aqm_tuner.params import TUNER_PARAMS, controller_values, design_kwargs
 
     duration, second = 50.0, 25.0
-    over = {"aqm_plant": {"duration": duration, "lockstep_timeout": 0.25}}
+    # the default lockstep_timeout (1 s): with 0.25 s the restart of the tuner (a new process
+    # and its discovery, on 2 cores) once delayed an answer into a miss
+    over = {"aqm_plant": {"duration": duration, "lockstep_timeout": 1.0}}
     answers: list = []
+    defaults = {s.name: s.default for s in TUNER_PARAMS}
+    want50 = controller_values(design(**design_kwargs(defaults)).to_dict(), defaults)
+    want40 = controller_values(design(**design_kwargs({**defaults, "N": 40.0})).to_dict(),
+                               {**defaults, "N": 40.0})
+    repush: dict = {}
     probe = Probe(int(ros_env["ROS_DOMAIN_ID"]))
     events = stray_events(probe, (11.0, 11.5, 12.0)) + [
         retune_event(14.0, {"N": 40.0}),
@@ -248,7 +285,10 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
         # pausing: the plant holds simulated time while the calls are answered
         Event(22.0, "50 concurrent retunes", fifty_retunes(answers), pause=True),
         Event(27.0, "stall of the plant", stall("aqm_plant", 2.0)),
-        restart_event(31.0, "aqm_pid_controller", down=0.5),
+        noting_when_done(restart_event(31.0, "aqm_pid_controller", down=0.5), repush),
+        # the plant holds until the tuner re-pushed to the restarted controller (discovery can
+        # take a heartbeat, 3 s: the loop would run on past the plant's restart meanwhile)
+        repush_awaited(36.0, repush),
         restart_event(40.0, "aqm_plant", down=0.5, duration=second),
     ]
     started = time.monotonic()
@@ -264,7 +304,8 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
                                                        outcome.events[0].outcome.split("(stamp ")[1],
                                                        outcome.events[1].outcome, outcome.events[2].outcome,
                                                        "accepted"]
-    assert all(e.outcome.startswith("sent") for e in outcome.events[:3])
+    assert all(e.outcome.startswith("sent") and e.outcome.endswith(", acknowledged")
+               for e in outcome.events[:3]), [e.outcome for e in outcome.events[:3]]
     tel, states = segments(outcome.mcap)
     assert len(tel) == 2 and len(states) == 2, (len(tel), len(states))
     first, later = states
@@ -279,33 +320,37 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
     assert np.array_equal(column(tel[0], "q")[:n], ref["q"][:n])
     assert np.array_equal(column(tel[0], "p")[:n], ref["p_plant"][:n] if "p_plant" in ref else ref["p"][:n]) \
         or np.array_equal(column(tel[0], "p")[1:n], ref["p"][:n - 1])
-    # (the counters start again with the restarted controller at 31 s)
-    foreign = column(first, "foreign_samples")
-    assert foreign.max() == 3.0 and column(first, "resets").max() == 0.0
-    held = column(first, "held_samples")
-    assert held[:-2].max() == 0.0       # the last two: the plant's restart, below
+    # (the counters start again with the restarted controller at 31 s.) A stray is foreign while
+    # the plant's stream runs; one that comes while the plant is paused (the retune's pause at
+    # 14 s: the probe waits up to a heartbeat for each acknowledgement, so a stray can land in
+    # it) follows a silence of the plant longer than the lock's 1 s: it is held (answered with
+    # the held p, never given to the law) and the plant's next sample takes its stream back at
+    # once (test_streams.py). Either way no stray reached the law (bit for bit above).
+    pre = column(first, "t") < 31.0
+    foreign, held = column(first, "foreign_samples")[pre], column(first, "held_samples")[pre]
+    assert foreign.max() + held.max() == 3.0, (foreign.max(), held.max())
+    assert column(first, "resets").max() == 0.0
     # 2. no lost samples counted, anywhere (per stream; the strays' sequence numbers never enter)
     assert column(first, "lost_samples").max() == 0.0 and column(later, "lost_samples").max() == 0.0
 
     # 3. no silent overwrite of gains: from the retune on, the controller ran the N = 40 design
     #    (the restarted tuner adopted it; the 50 retunes designed it again), never the params
     #    file's N = 50 design again
-    defaults = {s.name: s.default for s in TUNER_PARAMS}
-    want50 = controller_values(design(**design_kwargs(defaults)).to_dict(), defaults)
-    want40 = controller_values(design(**design_kwargs({**defaults, "N": 40.0})).to_dict(),
-                               {**defaults, "N": 40.0})
     kp = np.concatenate([column(first, "kp"), column(later, "kp")])
     t_all = np.concatenate([column(first, "t"), column(later, "t") + 1e6])   # later: after
     after_retune = t_all >= 14.0
     # the controller restarted at 31 s runs its own start-up gains until the tuner re-pushes
-    # (within a watch period: docs/stack.md); those samples are the restarted process's first
+    # (a watch period, 0.2 s, once discovery has matched the tuner's parameter client with the
+    # new controller: docs/stack.md; bounded in wall time, as the event measured it: in lockstep
+    # the loop runs 5-15 simulated s per wall s); those samples are the restarted process's first
     tuned = np.abs(kp / want40["kp"] - 1.0) < 1e-6
     own = np.flatnonzero(after_retune & ~tuned)
     if own.size:
         repushed = np.flatnonzero(tuned & (np.arange(kp.size) > own[0]))[0]
         assert np.all((t_all[own] >= 31.0) & (own < repushed)), t_all[own]
         assert np.all(kp[own] == 3.845e-3)         # the controller's own start-up kp
-        assert t_all[repushed] - t_all[own[0]] < 5.0
+    assert repush.get("wall", math.inf) < 10.0, outcome.events[-2].outcome
+    assert np.all(t_all[own] < 36.0)
     assert not np.any(kp[after_retune] == want50["kp"])
     assert "adopting that network" in outcome.logs["aqm_tuner"].read_text()
 

@@ -143,7 +143,9 @@ def test_bad_retunes_are_refused_and_the_loop_is_undisturbed(ros_env, tmp_path):
 
 
 def test_controller_killed_and_restarted_mid_run(ros_env, tmp_path):
-    overrides = {"aqm_plant": {"lockstep_timeout": 0.25}}
+    # the default lockstep_timeout (1 s): with 0.25 s an answer that a loaded machine delayed
+    # that long around the kill counted as a miss, and the first miss was then an answered one
+    overrides = {"aqm_plant": {"lockstep_timeout": 1.0}}
     trace, outcome, _ = run_stack(ros_env, tmp_path, 45.0,
                                   events=[restart_event(15.0, CONTROLLER_NODE, down=1.0)],
                                   overrides=overrides)

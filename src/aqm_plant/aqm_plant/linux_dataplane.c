@@ -200,6 +200,7 @@ static int64_t red_count = -1;
 static int64_t buffer_pkts, mtu;
 static int64_t q_len, serving = -1, serve_start, busy_until, link_free, last_release;
 static struct sample acc;      /* the cumulative counters */
+static double lost_slots_exact; /* the stalls' lost service time in slots, fractions kept */
 static int64_t busy_done_ns, q_changed_at;
 
 /* RED's per-packet decision (Floyd's count, ns-3's wait) or an independent draw */
@@ -306,7 +307,8 @@ static void departures(int64_t now)
         link_free = busy_until;
         int64_t slot = service_ns((int32_t)mtu);
         if (late > slot) {         /* a stall: resynchronise, the missed slots are lost */
-            acc.lost_slots += late / slot;
+            lost_slots_exact += (double)late / (double)slot;
+            acc.lost_slots = (int64_t)lost_slots_exact;   /* each stall's fraction too */
             link_free = now;
         }
         if (q_head >= 0)
