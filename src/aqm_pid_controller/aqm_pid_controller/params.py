@@ -80,6 +80,11 @@ SPECS = [
     ParamSpec("tracking_tc", 0.0, "tracking time constant Tt of back_calculation (0: "
               "sqrt(kd/ki) if kd > 0, else kp/ki, as control_toolbox, at most 3600 s)", unit="s",
               **_TIME),
+    ParamSpec("median_rate", 0.0, "rate of the PID's median correction: the set point the "
+              "PID acts on is q_ref + o, o moving by median_rate per second towards the side the "
+              "queue sample is not on (q < q_ref: up), within [-q_ref, q_ref], so that the median "
+              "of q (not the mean, which the integral alone holds) settles at q_ref (0: off, the "
+              "paper's law)", unit="packets/s", min=0.0, max=Q_LIMIT),
     ParamSpec("i_min", -1.0, "lower limit of the integral term (in units of p, separate from "
               "p_min)", min=-I_LIMIT, max=I_LIMIT),
     ParamSpec("i_max", 1.0, "upper limit of the integral term (in units of p, separate from "

@@ -76,6 +76,22 @@ increment, and with ``derivative_on = 'error'`` through the derivative of the
 error sequence: that is the control action it asks for).  Before the first
 sample (or after a reset) there is nothing to keep continuous.
 
+Median correction (``median_rate`` r [packets/s], 0: off, the paper's law).  The
+integral drives the *mean* error to zero; on a queue bounded at 0 whose samples include
+empty spells no law can shorten (real TCP under a changing network) that leaves the
+median well below q_ref.  With
+r > 0 the set point the three terms act on is q_ref + o_k, the offset o moving by
+r T_k per sample towards the side the sample is not on::
+
+    o_k = clamp(o_{k-1} + r T_k sign(q_ref - q_k), -q_ref, q_ref)    (o_0 = 0)
+    e_k = q_k - q_ref - o_k
+
+(a stochastic-approximation median tracker: o is stationary when q is above q_ref as
+often as below, i.e. at median(q) = q_ref).  It is slow by design (r T_k per sample)
+and bounded, so the linear loop the tuner certifies is the one about q_ref + o; a
+first or gap sample does not move it; the state reports it as ``median_offset``.  The
+derivative on the error (``derivative_on = 'error'``) uses q - q_ref, without o.
+
 First sample, gaps, resets (see :mod:`aqm_pid_controller.law`): a sample
 without a preceding interval sets y_{k-1} = y_k and d = 0 (no derivative
 spike) and adds no increment; a first sample starts from u_I = 0, a gap sample
@@ -142,9 +158,11 @@ class PID(Law):
         self.tf = v["derivative_filter_tc"]
         self.on_measurement = v["derivative_on"] == "measurement"
         self.tracking_tc = v["tracking_tc"] or default_tracking_tc(self.kp, self.ki, self.kd)
+        self.median_rate = v["median_rate"]
 
     def _init(self) -> None:
         self.u_i = 0.0          # stored integral term u_I[k-1] [p]
+        self.offset = 0.0       # the median correction o of the set point [packets]
         self.d = 0.0            # filtered rate of y, d_{k-1} [packets/s]
         self._q_prev = 0.0      # q_{k-1} and the q_ref it was compared with
         self._q_ref_prev = 0.0
@@ -172,7 +190,11 @@ class PID(Law):
         return clamp(x, self.i_min, self.i_max)
 
     def _sample(self, t: float, q: float, dt: float | None) -> float:
-        e = q - self.q_ref
+        if dt is not None and self.median_rate > 0.0 and q != self.q_ref:
+            step = self.median_rate * dt
+            self.offset = clamp(self.offset + (step if q < self.q_ref else -step),
+                                -self.q_ref, self.q_ref)
+        e = q - self.q_ref - self.offset
         u_p = self.kp * e
         # derivative: filtered backward difference of y (q or e)
         if dt is None:
@@ -254,4 +276,5 @@ class PID(Law):
             "u_d": self.u_d, "p_ff": self.p_ff, "kp": self.kp, "ki": self.ki, "kd": self.kd,
             "saturated": self.saturated, "windup": self.windup, "integral": self.u_i,
             "derivative_rate": self.d, "tracking_tc": self.tracking_tc,
+            "median_offset": self.offset,
         }

@@ -93,6 +93,7 @@ def test_every_default_passes_the_cross_checks():
     ({"kd": math.inf}, "kd = inf is not finite"),
     ({"stale_timeout": 0.0}, "stale_timeout = 0.0 is out of range: must be in (0, 3600]"),
     ({"anti_windup": "clamp"}, "anti_windup = 'clamp' is not allowed"),
+    ({"median_rate": -0.5}, "median_rate = -0.5 is out of range: must be in [0, 1e+12]"),
     ({"kpp": 1.0}, "unknown parameter 'kpp' (did you mean 'kp'?)"),
 ])
 def test_refused_values_name_the_value_and_the_rule(values, reason):

@@ -372,3 +372,50 @@ def test_take_over_cut_by_the_integral_limits():
     # u_I would be 0.5 - 0.04 = 0.46; the limit cuts it to 0.05: p = 0.04 + 0.05
     assert law.update(3.0, 120.0) == pytest.approx(0.09, rel=1e-14)
     assert law.state()["integral"] == 0.05
+
+
+# ------------------------------------------------------------------ median correction
+def test_median_correction_hand_computed_sequence():
+    """median_rate moves the set point by rate * T_k towards the side q is not on; every number by hand."""
+    law = make_law(dict(kp=0.01, ki=0.0, kd=0.0, q_ref=10.0, p_ff=0.5, median_rate=2.0, **UNLIMITED))
+    got = run(law, [(0.0, 8.0), (0.1, 8.0), (0.25, 12.0), (0.3, 10.0), (0.4, 12.0)])
+    # k0: no interval: o = 0, e = -2          -> 0.48
+    # k1: T = 0.1, q < q_ref: o = 0.2, e = -2.2 -> 0.478
+    # k2: T = 0.15, q > q_ref: o = -0.1, e = 2.1 -> 0.521
+    # k3: q = q_ref: o stays -0.1, e = 0.1      -> 0.501
+    # k4: T = 0.1, q > q_ref: o = -0.3, e = 2.3 -> 0.523
+    assert got == pytest.approx([0.48, 0.478, 0.521, 0.501, 0.523], rel=1e-12)
+    assert law.state()["median_offset"] == pytest.approx(-0.3, rel=1e-12)
+    assert law.state()["error"] == pytest.approx(2.3, rel=1e-12)
+
+
+def test_median_correction_is_bounded_by_q_ref():
+    law = make_law(dict(kp=0.0, ki=0.0, kd=0.0, q_ref=1.0, median_rate=10.0))
+    run(law, [(0.1 * k, 0.0) for k in range(10)])
+    assert law.state()["median_offset"] == 1.0          # 0, 1, 2, ... capped at q_ref
+    run(law, [(1.0 + 0.1 * k, 1e6) for k in range(10)])
+    assert law.state()["median_offset"] == -1.0
+
+
+def _skewed_loop(median_rate, n=40000, seed=3):
+    """A static plant q = max(0, 150 - 1000 p + n), n exponential (mean 0, right-skewed), closed by a PI."""
+    rng = np.random.default_rng(seed)
+    noise = rng.exponential(20.0, n) - 20.0
+    law = make_law(dict(kp=0.0, ki=0.02, kd=0.0, q_ref=100.0, median_rate=median_rate,
+                        anti_windup="none"))
+    p, qs = 0.0, []
+    for k in range(n):
+        q = max(0.0, 150.0 - 1000.0 * p + noise[k])
+        qs.append(q)
+        p = law.update(0.01 * k, q)
+    return np.asarray(qs[n // 2:])
+
+
+def test_median_correction_puts_the_median_at_q_ref_where_the_integral_alone_holds_the_mean():
+    """Right-skewed noise: the integral alone drives the mean error to zero, so the median sits
+    below q_ref (about 20 ln 2 - 20 = -6.1 packets for this noise); with the correction the
+    median settles at q_ref."""
+    plain, corrected = _skewed_loop(0.0), _skewed_loop(2.0)
+    assert abs(np.mean(plain) - 100.0) < 0.5
+    assert np.median(plain) < 96.0
+    assert abs(np.median(corrected) - 100.0) < 1.0
