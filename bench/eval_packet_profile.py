@@ -5,16 +5,18 @@
 
 runs, for each controller, the closed loop of ``aqm compare``'s loop cell (the case's stack
 config, the plant ``--model``, default packet) for every seed and prints the mean over the
-seeds of the metrics after the transient (t >= ``--transient``): q p5/p50/p95, the ISE after
-the transient (the integral of (q - q0)^2 over t >= transient [packets^2 s]), the share of
+seeds of the metrics after the transient (t >= ``--transient``): q mean/p5/p50/p95, the ISE
+after the transient (the integral of (q - q0)^2 over t >= transient [packets^2 s], q0 the
+case's whatever set point the controller holds; per seed on stderr), the share of
 samples with p = 0, the mean p, utilisation (as the plant reports it), drops and timeouts
 over the run.  The
 controllers are ``aqm compare``'s entries (``--entries``: their design cells, as compare
 builds them) and ``profile``: the ``packet`` profile's design (aqm_tuner.profiles) for
 ``--profile-network`` (default the case's tuner network) with the given calibration and noise
-level, and the profile's anti-windup (``--anti-windup`` overrides it).  ``--hold`` sets the
-robustness scenario's ``robust_resample_period`` [s], ``--plant KEY=VALUE`` (repeatable) any other
-plant value of the runs (e.g. ``robust_Tp_slew=0.1``, ``packet_rto=linux``,
+level, and the profile's anti-windup (``--anti-windup`` overrides it; ``--controller KEY=VALUE``
+sets any other controller value of the profile, e.g. ``median_rate=1`` or ``q_ref=110``).
+``--hold`` sets the robustness scenario's ``robust_resample_period`` [s], ``--plant KEY=VALUE``
+(repeatable) any other plant value of the runs (e.g. ``robust_Tp_slew=0.1``, ``packet_rto=linux``,
 ``scenario=constant``).  Finished runs are cached in
 ``results/eval/cache`` (keyed by the run's values).
 """
@@ -73,6 +75,7 @@ def profile_values(args, tuner: dict):
                                                                  else values["gain_factor"])
     if args.anti_windup:
         ctl["anti_windup"] = args.anti_windup
+    ctl.update(args.controller_values)
     return ctl, result
 
 
@@ -82,8 +85,8 @@ def metrics(trace, q0: float, transient: float) -> dict:
     p = np.asarray(trace["p"], float)
     after = t >= transient
     dt = np.diff(t, append=t[-1] + (t[-1] - t[-2]))
-    out = {"q_p5": float(np.percentile(q[after], 5)), "q_p50": float(np.percentile(q[after], 50)),
-           "q_p95": float(np.percentile(q[after], 95)),
+    out = {"q_mean": float(np.mean(q[after])), "q_p5": float(np.percentile(q[after], 5)),
+           "q_p50": float(np.percentile(q[after], 50)), "q_p95": float(np.percentile(q[after], 95)),
            "ise_after": float(np.sum((q[after] - q0) ** 2 * dt[after])),
            "p_zero": float(np.mean(p[after] <= 0.0)), "p_mean": float(np.mean(p[after])),
            "utilisation": float(np.mean(np.asarray(trace["utilisation"], float)[after]))}
@@ -110,10 +113,12 @@ def run(case: str, ctl: dict, seed: int, model: str, hold, transient: float, ext
     f = CACHE / f"{key}.json"
     if f.exists():
         d = json.loads(f.read_text())
-        return d.get("metrics", d)
+        if "q_mean" in d.get("metrics", d):
+            return d.get("metrics", d)
     cfg = load_stack_config(None, {PLANT_NODE: plant, CONTROLLER_NODE: controller,
                                    TUNER_NODE: v[TUNER_NODE]})
-    m = metrics(plant_loop(cfg.plant, cfg.controller), float(controller["q_ref"]), transient)
+    # the error against the case's q0 (a controller may hold another q_ref)
+    m = metrics(plant_loop(cfg.plant, cfg.controller), float(v[CONTROLLER_NODE]["q_ref"]), transient)
     CACHE.mkdir(parents=True, exist_ok=True)
     f.write_text(json.dumps(m))
     return m
@@ -147,11 +152,15 @@ def main(argv=None) -> int:
                    help="the profile from this calibration file (as compare's packet entry), then the flags")
     p.add_argument("--tuner", action="append", default=[], metavar="KEY=VALUE",
                    help="a tuner value of the profile's design (repeatable; e.g. w1_num=[0.02,2])")
+    p.add_argument("--controller", action="append", default=[], metavar="KEY=VALUE",
+                   help="a controller value of the profile (repeatable; e.g. tracking_tc=20)")
     p.add_argument("--p-ff", dest="p_ff", choices=("p0", "equilibrium"), default="p0",
                    help="the profile's feed-forward: the fluid p0 (as the tuner pushes it) or p0 / gain factor")
     args = p.parse_args(argv)
     from aqm_common.params import parse_value_text
     extra = {k: parse_value_text(v) for k, _, v in (a.partition("=") for a in args.plant)}
+    args.controller_values = {k: parse_value_text(v) for k, _, v in
+                              (a.partition("=") for a in args.controller)}
     args.tuner_values = {k: parse_value_text(v) for k, _, v in (a.partition("=") for a in args.tuner)}
     from aqm_common.interfaces import TUNER_NODE
 
@@ -168,8 +177,8 @@ def main(argv=None) -> int:
         controllers["profile"] = ctl
     for e in [e for e in args.entries.split(",") if e]:
         controllers[e] = entry_values(args.case, e)
-    keys = ("q_p5", "q_p50", "q_p95", "ise_after", "p_zero", "p_mean", "utilisation", "drops",
-            "timeouts")
+    keys = ("q_mean", "q_p5", "q_p50", "q_p95", "ise_after", "p_zero", "p_mean", "utilisation",
+            "drops", "timeouts")
     print(f"case {args.case}, model {args.model}, seeds {args.seeds}, hold {args.hold}, plant {extra}, "
           f"after t >= {args.transient:g} s (means over the seeds)")
     print("| controller | " + " | ".join(keys) + " | p95 - p5 |")
@@ -180,7 +189,8 @@ def main(argv=None) -> int:
         agg = {k: float(np.mean([m[k] for m in ms])) for k in keys if k in ms[0]}
         print(f"| {name} | " + " | ".join(f"{agg[k]:.4g}" if k in agg else "-" for k in keys)
               + f" | {agg['q_p95'] - agg['q_p5']:.4g} |", flush=True)
-        print(f"  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        print(f"  ({time.perf_counter() - t0:.0f} s; ISE after the transient per seed: "
+              + ", ".join(f"{m['ise_after']:.4g}" for m in ms) + ")", file=sys.stderr)
     return 0
 
 
