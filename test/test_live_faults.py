@@ -72,10 +72,21 @@ class Probe:
 
 
 def stray_events(probe: Probe, times) -> list[Event]:
+    """The strays at ``times``, after a pause that lets discovery match the probe with the
+    controller and the recorder both ways (a sample sent before the reader side has matched is
+    repaired only at the writer's next heartbeat, 3 s or more: the run could end first, or the
+    stray arrive in a later pause of the plant, where it is held instead of foreign)."""
     def make(label, when, q):
         return lambda run: probe.stray(label, when(run._t_sim), q)
-    return [Event(at, f"stray: {label}", make(label, when, q))
-            for at, (label, when, q) in zip(times, STRAYS)]
+
+    def matched(run) -> str:
+        deadline = time.monotonic() + 20.0
+        while run.recorder.publisher_count(QUEUE_TOPIC) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)              # the controller's side, which the test cannot see
+        return f"{run.recorder.publisher_count(QUEUE_TOPIC)} publishers on {QUEUE_TOPIC}"
+    return [Event(times[0] - 1.0, "the probe matched", matched, pause=True)] + [
+        Event(at, f"stray: {label}", make(label, when, q)) for at, (label, when, q) in zip(times, STRAYS)]
 
 
 def test_strays_from_another_node_leave_the_lockstep_run_unchanged(ros_env, tmp_path):
@@ -88,8 +99,9 @@ def test_strays_from_another_node_leave_the_lockstep_run_unchanged(ros_env, tmp_
         outcome = run.run()
     finally:
         probe.close()
+    strays = outcome.events[1:]         # after the pause for discovery
     assert all(e.outcome.startswith("sent") and e.outcome.endswith(", acknowledged")
-               for e in outcome.events), [e.outcome for e in outcome.events]
+               for e in strays), [e.outcome for e in outcome.events]
     trace = trace_from_mcap(outcome.mcap)
     n = int(round(duration / T))
     ref = simulate(load_stack_config(CONFIG, over)).trace
@@ -300,12 +312,12 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
         probe.close()
     wall = time.monotonic() - started
     print(f"fault sequence: {wall:.1f} s wall; " + "; ".join(f"{e.label}: {e.outcome}" for e in outcome.events))
-    assert [e.outcome for e in outcome.events[:4]] == ["sent 10 s in the past (stamp " +
-                                                       outcome.events[0].outcome.split("(stamp ")[1],
-                                                       outcome.events[1].outcome, outcome.events[2].outcome,
+    assert [e.outcome for e in outcome.events[1:5]] == ["sent 10 s in the past (stamp " +
+                                                        outcome.events[1].outcome.split("(stamp ")[1],
+                                                        outcome.events[2].outcome, outcome.events[3].outcome,
                                                        "accepted"]
     assert all(e.outcome.startswith("sent") and e.outcome.endswith(", acknowledged")
-               for e in outcome.events[:3]), [e.outcome for e in outcome.events[:3]]
+               for e in outcome.events[1:4]), [e.outcome for e in outcome.events[:4]]
     tel, states = segments(outcome.mcap)
     assert len(tel) == 2 and len(states) == 2, (len(tel), len(states))
     first, later = states
