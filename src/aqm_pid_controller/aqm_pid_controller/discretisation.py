@@ -25,15 +25,18 @@ values of the same shape.  ``sample_period = 0`` gives the continuous PID.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["integral_response", "derivative_response", "pid_response", "hold_delay"]
 
 
 def _check(sample_period: float, derivative_filter_tc: float = 0.0) -> None:
-    if not (np.isfinite(sample_period) and sample_period >= 0.0):
+    # math.isfinite: a scalar check, called at every frequency response the tuner computes
+    if not (math.isfinite(sample_period) and sample_period >= 0.0):
         raise ValueError(f"sample_period = {sample_period!r} s is out of range: must be >= 0")
-    if not (np.isfinite(derivative_filter_tc) and derivative_filter_tc >= 0.0):
+    if not (math.isfinite(derivative_filter_tc) and derivative_filter_tc >= 0.0):
         raise ValueError(
             f"derivative_filter_tc = {derivative_filter_tc!r} s is out of range: must be >= 0")
 

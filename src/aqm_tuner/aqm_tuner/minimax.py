@@ -58,19 +58,15 @@ def simplex_qp(M: np.ndarray, f: np.ndarray, iterations: int = 200,
     """
     m = len(f)
     ns = m if n_simplex is None else int(n_simplex)
-    e = np.zeros(m)
-    e[:ns] = 1.0
     lam = np.zeros(m)
-    if start is not None and len(start) == m and np.all(np.asarray(start) >= 0) \
-            and np.sum(start[:ns]) > 0:
+    if start is not None and len(start) == m and min(start) >= 0 and sum(start[:ns]) > 0:
         lam = np.array(start, dtype=float)
         lam[:ns] /= lam[:ns].sum()
     else:
         lam[int(np.argmax(f[:ns]))] = 1.0
     free = lam > 0
-    scale = max(1.0, float(np.max(np.abs(M))), float(np.max(np.abs(f))))
+    scale = max(1.0, float(np.abs(M).max()), float(np.abs(f).max()))
     tiny, small = 1e-12 * scale, 1e-13 * scale
-    eyes = {}
     for _ in range(iterations):
         r = M @ lam - f
         F = free.nonzero()[0]
@@ -78,37 +74,43 @@ def simplex_qp(M: np.ndarray, f: np.ndarray, iterations: int = 200,
         unbounded = False
         k = F.size
         # F is ascending and the simplex entries come first: its first s are the peaks'
-        s = int(np.count_nonzero(F < ns))
+        s = k if ns == m else int(np.count_nonzero(F < ns))
         if k > 1 or (k == 1 and s == 0):
             # a basis of the null space of eF' p_F = 0: unit vectors of the free constraint
             # multipliers, differences e_j - e_last of the free peak multipliers (not
             # orthonormal; the reduced problem and its flat directions do not need it)
-            Z = np.eye(k)
-            if s:
-                Z[s - 1, :s] = -1.0
-                cols = eyes.get((k, s))
-                if cols is None:
-                    cols = eyes[(k, s)] = [j for j in range(k) if j != s - 1]
-                Z = Z[:, cols]
-            Hr = Z.T @ M[np.ix_(F, F)] @ Z
+            Z = _null_basis(k, s)
+            MF = M if k == m else M[F][:, F]
+            Hr = Z.T @ MF @ Z
             gr = Z.T @ r[F]
-            ev, V = np.linalg.eigh(0.5 * (Hr + Hr.T))
-            gv = V.T @ gr
-            flat = ev <= tiny
-            if (flat & (np.abs(gv) > small)).any():
-                y = -V[:, flat] @ gv[flat]          # zero curvature, descent
-                unbounded = True
+            if Hr.shape[0] == 1:
+                # one free direction: its eigen-decomposition is itself (LAPACK's for n = 1)
+                h1, g1 = float(Hr[0, 0]), float(gr[0])
+                if h1 <= tiny:
+                    if abs(g1) > small:
+                        y = -np.array([g1])          # zero curvature, descent
+                        unbounded = True
+                    else:
+                        y = np.zeros(1)
+                else:
+                    y = -np.array([g1 / h1])
             else:
-                y = -V[:, ~flat] @ (gv[~flat] / ev[~flat])
+                ev, V = np.linalg.eigh(0.5 * (Hr + Hr.T))
+                gv = V.T @ gr
+                flat = ev <= tiny
+                if (flat & (np.abs(gv) > small)).any():
+                    y = -V[:, flat] @ gv[flat]          # zero curvature, descent
+                    unbounded = True
+                else:
+                    y = -V[:, ~flat] @ (gv[~flat] / ev[~flat])
             p[F] = Z @ y
         if np.abs(p).max() <= 1e-12:         # no move on this face (rounding level)
             # optimal on this face? multipliers of the zero bounds
-            Fs = F[:s]
-            nu = float(np.mean(r[Fs])) if s else 0.0
+            nu = float(r[F[:s]].sum() / s) if s else 0.0
             W = (~free).nonzero()[0]
             if W.size == 0:
                 return lam
-            mult = r[W] - nu * e[W]
+            mult = r[W] - nu * (W < ns)
             j = int(np.argmin(mult))
             if mult[j] >= -tiny:
                 return lam
@@ -130,6 +132,25 @@ def simplex_qp(M: np.ndarray, f: np.ndarray, iterations: int = 200,
         lam = np.maximum(lam, 0.0)
         lam[:ns] /= lam[:ns].sum()
     return lam
+
+
+#: the null-space bases of simplex_qp's working sets, by (free multipliers, free peak multipliers)
+_NULL_BASES: dict = {}
+
+
+def _null_basis(k: int, s: int) -> np.ndarray:
+    """Columns spanning {p in R^k: p_0 + ... + p_(s-1) = 0}: unit vectors e_j of the free
+    constraint multipliers (j >= s) and e_j - e_(s-1) of the free peak multipliers (j < s - 1).
+    Cached (read-only): the working sets repeat."""
+    Z = _NULL_BASES.get((k, s))
+    if Z is None:
+        Z = np.eye(k)
+        if s:
+            Z[s - 1, :s] = -1.0
+            Z = Z[:, [j for j in range(k) if j != s - 1]]
+        Z.setflags(write=False)
+        Z = _NULL_BASES[(k, s)] = Z
+    return Z
 
 
 @dataclass
