@@ -13,6 +13,7 @@ import numpy as np
 
 __all__ = [
     "clip_halfplane",
+    "next_vertices",
     "polygon_area",
     "polygon_centroid",
     "interior_point",
@@ -74,6 +75,13 @@ def intersect_convex(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     return out
 
 
+def next_vertices(a: np.ndarray) -> np.ndarray:
+    """The vertices (rows) shifted by one: row i holds row i + 1, the last the first.
+    ``np.roll(a, -1, axis=0)``'s values, without its general-axis bookkeeping (which cost
+    more than the arithmetic on these few vertices: the design calls it ~400 times)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
 def polygon_area(poly: np.ndarray) -> float:
     """Signed area (> 0 for counter-clockwise vertices).
 
@@ -89,7 +97,7 @@ def polygon_area(poly: np.ndarray) -> float:
     if len(poly) < 3:
         return 0.0
     x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    return 0.5 * float(np.dot(x, next_vertices(y)) - np.dot(next_vertices(x), y))
 
 
 def polygon_centroid(poly: np.ndarray) -> np.ndarray:
@@ -110,7 +118,7 @@ def polygon_centroid(poly: np.ndarray) -> np.ndarray:
     if abs(A) < 1e-300:
         return poly.mean(axis=0)
     x, y = poly[:, 0], poly[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    xn, yn = next_vertices(x), next_vertices(y)
     cross = x * yn - xn * y
     return np.array([np.sum((x + xn) * cross), np.sum((y + yn) * cross)]) / (6.0 * A)
 
@@ -132,8 +140,8 @@ def is_convex(poly: np.ndarray) -> bool:
     poly = np.asarray(poly, dtype=float)
     if len(poly) < 3:
         return False
-    edges = np.roll(poly, -1, axis=0) - poly
-    turn = edges[:, 0] * np.roll(edges[:, 1], -1) - edges[:, 1] * np.roll(edges[:, 0], -1)
+    edges = next_vertices(poly) - poly
+    turn = edges[:, 0] * next_vertices(edges[:, 1]) - edges[:, 1] * next_vertices(edges[:, 0])
     scale = 1e-12 * float(np.max(np.abs(edges))) ** 2
     return bool(np.all(turn >= -scale) or np.all(turn <= scale))
 
@@ -154,7 +162,7 @@ def interior_point(poly: np.ndarray) -> np.ndarray:
     ymin, ymax = poly[:, 1].min(), poly[:, 1].max()
     best, best_w = None, -1.0
     px, py = poly[:, 0], poly[:, 1]
-    qx, qy = np.roll(px, -1), np.roll(py, -1)
+    qx, qy = next_vertices(px), next_vertices(py)
     for f in (0.5, 0.3, 0.7, 0.15, 0.85, 0.4, 0.6):
         y = ymin + f * (ymax - ymin)
         cond = (py > y) != (qy > y)

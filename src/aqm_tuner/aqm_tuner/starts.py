@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .decay import shifted_counts
-from .geometry import is_convex, polygon_centroid
+from .geometry import is_convex, next_vertices, polygon_centroid
 from .linear_model import LoopModel
 from .stability import decide_unstable, ideal_companion, ideal_slices
 
@@ -25,7 +25,7 @@ def _cell_points(cell: np.ndarray, per_cell: int) -> np.ndarray:
     """
     c = polygon_centroid(cell)
     if is_convex(cell):
-        mids = 0.5 * (cell + np.roll(cell, -1, axis=0))
+        mids = 0.5 * (cell + next_vertices(cell))
         ends = np.vstack([cell, mids])
         t = (np.arange(per_cell // 2) + 1.0) / (per_cell // 2 + 1)
         pts = c + (ends[None, :, :] - c) * t[:, None, None]
