@@ -225,8 +225,13 @@ def loop_run(tmp: Path, duration: float, flags: list[str], namespaces: list[str]
     steps_per_s = cpu_ms = None
     if w is not None and w[0] > 0:
         steps_per_s, cpu_ms = w[0] / w[1], 1e3 * w[2] / w[0]
+    # the CPU of the whole tree up to the first sample (the last sampling before it): the
+    # start-up's load-independent part
+    before = [c for t, c in sampler.samples if t <= min(times)]
+    startup_cpu = sum(before[-1].values()) if before else None
     return {"steps": len(times), "steps_per_s": steps_per_s, "cpu_ms_per_step": cpu_ms,
-            "startup_s": (min(times) - started) * 1e-9, "complete": complete,
+            "startup_s": (min(times) - started) * 1e-9, "startup_cpu_s": startup_cpu,
+            "complete": complete,
             "counts": {ns or "/": [len(samples[ns]), answers[ns]] for ns in namespaces},
             "expected": expected, "out": str(out)}
 
@@ -234,6 +239,10 @@ def loop_run(tmp: Path, duration: float, flags: list[str], namespaces: list[str]
 def med(values) -> float | None:
     values = [v for v in values if v is not None]
     return statistics.median(values) if values else None
+
+
+def _num(value, spec: str = ".2f") -> str:
+    return "n/a" if value is None else format(value, spec)
 
 
 def spread(values, spec: str = ".0f") -> str:
@@ -292,6 +301,12 @@ def main(argv: list[str] | None = None) -> int:
         cratio = [r[c]["cpu_ms_per_step"] / r["pingpong"]["cpu_ms_per_rt"] for r in rounds
                   if r[c]["cpu_ms_per_step"]]
         start = [r[c]["startup_s"] for r in rounds]
+        start_cpu = [r[c].get("startup_cpu_s") for r in rounds]
+        # one process (single, fast) runs on one core at most: 1 / CPU per step is the rate it
+        # gets from a free core, whatever the machine's load (the wall rate is its share of one)
+        per_cpu = [1e3 / x for x in cpu if x]
+        share = [r[c]["steps_per_s"] * r[c]["cpu_ms_per_step"] * 1e-3 for r in rounds
+                 if r[c]["steps_per_s"] and r[c]["cpu_ms_per_step"]]
         complete = all(r[c]["complete"] for r in rounds)
         what = CONFIGS[c][0]
         print(f"  {c} ({what}): {med(rate):.0f} ({spread(rate)}) steps/s, ratio to the ping-pong "
@@ -315,9 +330,16 @@ def main(argv: list[str] | None = None) -> int:
         record(f"ROS loop, {c}: CPU per step over the ping-pong's CPU per round trip (per round)",
                med(cratio), "ratio", TARGET_CPU_RATIO if c == "default" else None,
                note=f"median of {n} rounds ({spread(cratio, '.2f')})", bench="loop")
+        if "--single-process" in CONFIGS[c][1]:
+            record(f"ROS loop, {c}: steps per CPU second (one process: the rate on a free core)",
+                   med(per_cpu), "steps/s", None, higher_is_better=True,
+                   note=f"1 / CPU per step, median of {n} rounds ({spread(per_cpu)}); the process had "
+                        f"{_num(med(share))} ({spread(share, '.2f')}) of a core in the wall-rate window",
+                   bench="loop")
         record(f"`aqm run`, {c}: command to first sample", med(start), "s", TARGET_STARTUP.get(c),
                bench="loop",
-               note=f"median of {n} rounds ({spread(start, '.2f')} s)")
+               note=f"median of {n} rounds ({spread(start, '.2f')} s); CPU of all its processes until "
+                    f"then {_num(med(start_cpu))} ({spread(start_cpu, '.2f')}) s")
     loops = {}
     for k in ks:
         loops[k] = []
