@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from aqm_common.rosenv import DOMAIN_IDS, choose_domain_id, domain_ids, ros_environment
+from aqm_common.rosenv import (DISCOVERY_PROFILE, DOMAIN_IDS, FASTDDS_PROFILES_ENV, choose_domain_id, domain_ids,
+                               ros_environment)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,6 +39,20 @@ def test_ros_environment_sets_the_hygiene_variables():
     env = ros_environment(33, "/tmp/x", base={"ROS_STATIC_PEERS": "10.0.0.1", "PATH": "/bin"})
     assert env["ROS_DOMAIN_ID"] == "33" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
     assert env["ROS_LOG_DIR"] == "/tmp/x" and "ROS_STATIC_PEERS" not in env
+
+
+def test_ros_environment_points_fast_dds_at_the_stacks_profile_unless_one_is_set():
+    import xml.etree.ElementTree as ET
+
+    env = ros_environment(33, "/tmp/x", base={})
+    assert env[FASTDDS_PROFILES_ENV] == DISCOVERY_PROFILE
+    ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    part = ET.parse(DISCOVERY_PROFILE).getroot().find("f:profiles/f:participant", ns)
+    assert part.get("is_default_profile") == "true"
+    ann = part.find("f:rtps/f:builtin/f:discovery_config/f:initialAnnouncements", ns)
+    assert int(ann.find("f:count", ns).text) * int(ann.find("f:period/f:nanosec", ns).text) * 1e-9 >= 3.0
+    assert ros_environment(33, "/tmp/x", base={FASTDDS_PROFILES_ENV: "/mine.xml"})[FASTDDS_PROFILES_ENV] \
+        == "/mine.xml"
 
 
 def test_isolated_uses_the_rule_and_refuses_a_bad_id():

@@ -21,6 +21,12 @@ from typing import Mapping, Sequence
 
 #: set in the environment once a process runs inside the private namespace
 NETNS_MARK = "AQM_PRIVATE_NETNS"
+#: Fast DDS (2.14) reads its default participant profile from this variable's file
+FASTDDS_PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+#: the stack's participant profile: initial announcements that last through the start-up of
+#: the nodes (a participant that starts later is otherwise found only at the next 3 s lease
+#: announcement); a profile file the user set is kept
+DISCOVERY_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fastdds_discovery.xml")
 
 #: the ROS_DOMAIN_IDs the project picks from when none is given: 5..94 (0, the default
 #: every ROS install uses, and the low ids people pick by hand are avoided; 101 is the
@@ -63,7 +69,8 @@ def domain_ids(first: int) -> "itertools.cycle[int]":
 
 
 def ros_environment(domain_id: int, log_dir: str, base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """``base`` (default: ``os.environ``) with the three hygiene variables set."""
+    """``base`` (default: ``os.environ``) with the three hygiene variables set, and the
+    stack's Fast DDS participant profile (:data:`DISCOVERY_PROFILE`) unless one is set."""
     domain_id = check_domain_id(domain_id)
     env = dict(os.environ if base is None else base)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -71,6 +78,7 @@ def ros_environment(domain_id: int, log_dir: str, base: Mapping[str, str] | None
     env["ROS_LOG_DIR"] = str(log_dir)
     env.pop("ROS_STATIC_PEERS", None)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    env.setdefault(FASTDDS_PROFILES_ENV, DISCOVERY_PROFILE)
     return env
 
 
