@@ -41,18 +41,21 @@ def test_ros_environment_sets_the_hygiene_variables():
     assert env["ROS_LOG_DIR"] == "/tmp/x" and "ROS_STATIC_PEERS" not in env
 
 
-def test_ros_environment_points_fast_dds_at_the_stacks_profile_unless_one_is_set():
+def test_the_discovery_profile_is_for_aqm_runs_own_process_only():
     import xml.etree.ElementTree as ET
 
-    env = ros_environment(33, "/tmp/x", base={})
-    assert env[FASTDDS_PROFILES_ENV] == DISCOVERY_PROFILE
+    # the node processes keep Fast DDS's announcements (31 participants of --loops 10 each
+    # announcing 40 times kept a parameter service from being found)
+    assert FASTDDS_PROFILES_ENV not in ros_environment(33, "/tmp/x", base={})
+    assert FASTDDS_PROFILES_ENV not in ros_environment(33, "/tmp/x",
+                                                       base={FASTDDS_PROFILES_ENV: DISCOVERY_PROFILE})
+    mine = ros_environment(33, "/tmp/x", base={FASTDDS_PROFILES_ENV: "/mine.xml"})
+    assert mine[FASTDDS_PROFILES_ENV] == "/mine.xml"        # the user's own profile passes on
     ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
     part = ET.parse(DISCOVERY_PROFILE).getroot().find("f:profiles/f:participant", ns)
     assert part.get("is_default_profile") == "true"
     ann = part.find("f:rtps/f:builtin/f:discovery_config/f:initialAnnouncements", ns)
     assert int(ann.find("f:count", ns).text) * int(ann.find("f:period/f:nanosec", ns).text) * 1e-9 >= 3.0
-    assert ros_environment(33, "/tmp/x", base={FASTDDS_PROFILES_ENV: "/mine.xml"})[FASTDDS_PROFILES_ENV] \
-        == "/mine.xml"
 
 
 def test_isolated_uses_the_rule_and_refuses_a_bad_id():

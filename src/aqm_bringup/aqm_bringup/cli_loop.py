@@ -571,7 +571,7 @@ def _run(args) -> int:
 
 def _start_run(args, config, retunes, domain: int, out: Path, loops: int = 1) -> int:
     """Start the stack (the inputs are checked), record, report."""
-    from aqm_common.rosenv import FASTDDS_PROFILES_ENV, ros_environment
+    from aqm_common.rosenv import ros_environment
 
     from .orchestrate import RunFailed, Session, StackRun, retune_event, run_loops
 
@@ -579,8 +579,7 @@ def _start_run(args, config, retunes, domain: int, out: Path, loops: int = 1) ->
     duration = float(config.plant["duration"])
     log_dir = Path(tempfile.mkdtemp(prefix="ros_logs.", dir=out))
     env = ros_environment(domain, str(log_dir))
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR",
-                                           FASTDDS_PROFILES_ENV)})
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "ROS_LOG_DIR")})
     say = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     for line in _header(config, "run"):
         say(line)

@@ -158,8 +158,12 @@ class Session:
     def __init__(self, env: Mapping[str, str], mcap: Path, namespaces: Sequence[str], *,
                  single_process: bool = False) -> None:
         from aqm_common.rosclient import BackgroundNode
+        from aqm_common.rosenv import DISCOVERY_PROFILE, FASTDDS_PROFILES_ENV
         from .recorder import McapRecorder
 
+        # this process's participant announces itself over the nodes' start-up (Fast DDS reads
+        # the variable at its first participant; the node processes get ``env``, without it)
+        os.environ.setdefault(FASTDDS_PROFILES_ENV, DISCOVERY_PROFILE)
         ns = namespaces[0] if len(namespaces) == 1 else ""
         self.single_process = single_process
         self.log_dir = Path(env.get("ROS_LOG_DIR", "."))

@@ -23,9 +23,12 @@ from typing import Mapping, Sequence
 NETNS_MARK = "AQM_PRIVATE_NETNS"
 #: Fast DDS (2.14) reads its default participant profile from this variable's file
 FASTDDS_PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
-#: the stack's participant profile: initial announcements that last through the start-up of
-#: the nodes (a participant that starts later is otherwise found only at the next 3 s lease
-#: announcement); a profile file the user set is kept
+#: the participant profile of ``aqm run``'s own process (its recorder's and its client's
+#: participant, which starts before the node processes): initial announcements that last
+#: through their start-up, so that they learn of it at once instead of at its next 3 s lease
+#: announcement.  Set for that process only (:class:`aqm_bringup.orchestrate.Session`): in
+#: every process of ``aqm run --loops 10`` (31 participants) the announcements kept a
+#: plant's parameter service from being found within 15 s
 DISCOVERY_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fastdds_discovery.xml")
 
 #: the ROS_DOMAIN_IDs the project picks from when none is given: 5..94 (0, the default
@@ -69,8 +72,7 @@ def domain_ids(first: int) -> "itertools.cycle[int]":
 
 
 def ros_environment(domain_id: int, log_dir: str, base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """``base`` (default: ``os.environ``) with the three hygiene variables set, and the
-    stack's Fast DDS participant profile (:data:`DISCOVERY_PROFILE`) unless one is set."""
+    """``base`` (default: ``os.environ``) with the three hygiene variables set."""
     domain_id = check_domain_id(domain_id)
     env = dict(os.environ if base is None else base)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -78,7 +80,8 @@ def ros_environment(domain_id: int, log_dir: str, base: Mapping[str, str] | None
     env["ROS_LOG_DIR"] = str(log_dir)
     env.pop("ROS_STATIC_PEERS", None)
     env.setdefault("PYTHONUNBUFFERED", "1")
-    env.setdefault(FASTDDS_PROFILES_ENV, DISCOVERY_PROFILE)
+    if env.get(FASTDDS_PROFILES_ENV) == DISCOVERY_PROFILE:
+        del env[FASTDDS_PROFILES_ENV]       # aqm run's own process's (see DISCOVERY_PROFILE)
     return env
 
 
