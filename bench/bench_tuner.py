@@ -36,7 +36,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")      # before numpy: as `aqm` runs the design
+import numpy as np  # noqa: E402
 from matplotlib.path import Path as MplPath
 
 import aqm_tuner.design as design_module

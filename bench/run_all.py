@@ -95,7 +95,10 @@ def main(argv: list[str] | None = None) -> int:
                if not only or s.stem.removeprefix("bench_") in only]
     fd, rows_path = tempfile.mkstemp(prefix="bench_rows.", suffix=".jsonl")
     os.close(fd)
-    env = {**os.environ, ENV: rows_path}
+    # one BLAS thread, as `aqm` and the tests run numpy (two cost a digital design 0.58 s of CPU
+    # instead of 0.09 s in bench_tuner's in-process rows)
+    env = {**os.environ, ENV: rows_path,
+           "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
     started = datetime.datetime.now(datetime.timezone.utc)
     before = machine()
     status = 0
