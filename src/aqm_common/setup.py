@@ -6,7 +6,7 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    # the Fast DDS participant profile aqm_common.rosenv points FASTRTPS_DEFAULT_PROFILES_FILE at
+    # the Fast DDS participant profile of aqm run's own process (aqm_common.rosenv.DISCOVERY_PROFILE)
     package_data={package_name: ['fastdds_discovery.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
