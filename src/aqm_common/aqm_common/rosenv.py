@@ -21,6 +21,15 @@ from typing import Mapping, Sequence
 
 #: set in the environment once a process runs inside the private namespace
 NETNS_MARK = "AQM_PRIVATE_NETNS"
+#: Fast DDS (2.14) reads its default participant profile from this variable's file
+FASTDDS_PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+#: the participant profile of ``aqm run``'s own process (its recorder's and its client's
+#: participant, which starts before the node processes): initial announcements that last
+#: through their start-up, so that they learn of it at once instead of at its next 3 s lease
+#: announcement.  Set for that process only (:class:`aqm_bringup.orchestrate.Session`): in
+#: every process of ``aqm run --loops 10`` (31 participants) the announcements kept a
+#: plant's parameter service from being found within 15 s
+DISCOVERY_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fastdds_discovery.xml")
 
 #: the ROS_DOMAIN_IDs the project picks from when none is given: 5..94 (0, the default
 #: every ROS install uses, and the low ids people pick by hand are avoided; 101 is the
@@ -71,6 +80,8 @@ def ros_environment(domain_id: int, log_dir: str, base: Mapping[str, str] | None
     env["ROS_LOG_DIR"] = str(log_dir)
     env.pop("ROS_STATIC_PEERS", None)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    if env.get(FASTDDS_PROFILES_ENV) == DISCOVERY_PROFILE:
+        del env[FASTDDS_PROFILES_ENV]       # aqm run's own process's (see DISCOVERY_PROFILE)
     return env
 
 
