@@ -253,7 +253,6 @@ def minimise_psi(evaluator, x0, *, free=(True, True, True), lower=None, upper=No
     start has reached it).
     """
     free = np.asarray(free, bool)
-    all_free = bool(free.all())
     S = np.ones(3) if scale is None else np.asarray(scale, float)
     Sf = S[free]
     merge = getattr(evaluator, "merge_peaks", merge_frequencies)
@@ -282,12 +281,8 @@ def minimise_psi(evaluator, x0, *, free=(True, True, True), lower=None, upper=No
             f = np.append(f, lim[0])
             G = np.vstack([G, lim[1][None, :]])
             H = np.concatenate([H, lim[2][None, :, :]])
-        if all_free:
-            Gf = G * Sf[None, :]
-            Hf = H * Sf[None, :, None] * Sf[None, None, :]
-        else:
-            Gf = G[:, free] * Sf[None, :]
-            Hf = H[:, free][:, :, free] * Sf[None, :, None] * Sf[None, None, :]
+        Gf = G[:, free] * Sf[None, :]
+        Hf = H[:, free][:, :, free] * Sf[None, :, None] * Sf[None, None, :]
         # multipliers of the previous QP carried to the matching peaks, else the max peak
         lam = np.zeros(len(f))
         if lam_prev is not None and omegas_prev is not None:
@@ -297,9 +292,7 @@ def minimise_psi(evaluator, x0, *, free=(True, True, True), lower=None, upper=No
         if lam.sum() <= 0:
             lam[np.argmax(f)] = 1.0
         lam /= lam.sum()
-        # np.tensordot(lam, Hf, axes=1) without its axis bookkeeping: the same dot
-        k_ = Hf.shape[1]
-        B = np.dot(lam.reshape(1, -1), Hf.reshape(len(lam), -1)).reshape(k_, k_)
+        B = np.tensordot(lam, Hf, axes=1)
         scale = max(1e-12, float(np.max(np.abs(Gf))) ** 2 / max(F, 1e-300))
         B = _pd(B, 1e-8 * max(scale, float(np.max(np.abs(B)))))
         if mu is None:
