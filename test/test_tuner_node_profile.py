@@ -40,9 +40,14 @@ def test_the_filter_chosen_is_pushed_and_bad_values_are_refused(ros_env, tmp_pat
         try:
             assert wait_until(lambda: probe.get_parameters("/aqm_pid_controller", PUSHED) == want,
                               START), tuner.output()
-            with probe.lock:
-                msgs = [diagnostic_values(m) for _, m in probe.messages["/aqm_tuner/result"]]
-            d = design_from_result(next(v for v in msgs if v["state"] == "designed"))
+            def designs():
+                with probe.lock:
+                    msgs = [diagnostic_values(m) for _, m in probe.messages["/aqm_tuner/result"]]
+                return [d for d in map(design_from_result, msgs) if d is not None]
+            # the result is latched; the probe's reader can match after the push (discovery),
+            # and it then gets the latest result only
+            assert wait_until(lambda: designs(), START), tuner.output()
+            d = designs()[-1]
             assert d["derivative_filter"]["chosen"] == want["derivative_filter_tc"]
             assert d["calibration"]["gain_factor"] == 1.34 and d["fluid"]["stable"]
             assert d["noise_rms"] == 8.2 and d["cost"] > d["psi"]

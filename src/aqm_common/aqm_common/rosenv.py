@@ -80,6 +80,9 @@ def ros_environment(domain_id: int, log_dir: str, base: Mapping[str, str] | None
     env["ROS_LOG_DIR"] = str(log_dir)
     env.pop("ROS_STATIC_PEERS", None)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    # a node that dies of a signal (a segfault in the middleware at shutdown was seen once)
+    # leaves the Python stacks of its threads in its log
+    env.setdefault("PYTHONFAULTHANDLER", "1")
     if env.get(FASTDDS_PROFILES_ENV) == DISCOVERY_PROFILE:
         del env[FASTDDS_PROFILES_ENV]       # aqm run's own process's (see DISCOVERY_PROFILE)
     return env
