@@ -536,7 +536,9 @@ class StackRun:
             # has matched the recorder's reader; what it sends until then is not delivered to
             # the recorder (volatile QoS), so the writers get a moment to catch up
             time.sleep(WRITER_MATCH_GRACE)
-        outcome = self.set_parameters(PLANT_NODE, {"paused": False})
+        # part of the start-up: with `--loops 10` (30 node processes starting on 2 cores) a
+        # plant's parameter service took longer than 15 s to answer
+        outcome = self.set_parameters(PLANT_NODE, {"paused": False}, timeout=self.startup_timeout)
         if outcome != "accepted":
             raise RunFailed(f"could not start the plant: {outcome}")
         self._pending = list(self.events)
