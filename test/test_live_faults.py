@@ -327,11 +327,11 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
     assert np.array_equal(column(tel[0], "p")[:n], ref["p_plant"][:n] if "p_plant" in ref else ref["p"][:n]) \
         or np.array_equal(column(tel[0], "p")[1:n], ref["p"][:n - 1])
     # (the counters start again with the restarted controller at 31 s.) A stray is foreign while
-    # the plant's stream runs; one that comes while the plant is paused (the retune's pause at
-    # 14 s: the probe waits up to a heartbeat for each acknowledgement, so a stray can land in
-    # it) follows a silence of the plant longer than the lock's 1 s: it is held (answered with
-    # the held p, never given to the law) and the plant's next sample takes its stream back at
-    # once (test_streams.py). Either way no stray reached the law (bit for bit above).
+    # the plant's stream runs; one that still came late (repaired at a heartbeat, 3 s) would
+    # land in the retune's pause at 14 s, after a silence of the plant longer than the lock's
+    # 1 s: it is then held (answered with the held p, never given to the law) and the plant's
+    # next sample takes its stream back at once (test_streams.py). Either way no stray reached
+    # the law (bit for bit above).
     pre = column(first, "t") < 31.0
     foreign, held = column(first, "foreign_samples")[pre], column(first, "held_samples")[pre]
     assert foreign.max() + held.max() == 3.0, (foreign.max(), held.max())
