@@ -93,15 +93,23 @@ def test_every_sample_of_the_run_on_its_stamp(run):
 
 
 def test_the_link_serves_at_C_while_backlogged(run):
-    """Departures plus the slots a stall lost, per backlogged second: C before and after the change."""
+    """Packets served plus the slots a stall lost, per backlogged second: C before and after the
+    change; the link busy all of a backlogged period but for the stalls."""
     cols, *_ = run
     q, t = cols["q"], cols["t"]
     for (t0, t1), C in (((4.0, 8.0), C1), ((9.0, 16.0), C2)):
-        busy = (q[:-1] > 0) & (q[1:] > 0) & _phase(cols, t0, t1)[:-1]
+        # more than a sample period's service queued at its start: backlogged throughout
+        # (q > 0 at both ends is not: with q = 1 the link idles inside the period)
+        busy = (q[:-1] > C * 0.01) & _phase(cols, t0, t1)[:-1]
         assert busy.sum() > 200, "the queue was not backlogged long enough to measure"
-        served = np.diff(cols["departures"])[busy].sum() + np.diff(cols["lost_slots"])[busy].sum()
+        # in full packets (bytes over the MTU): departures count packets of any size, and a
+        # window with the closing flows' short packets held 16 departures at C = 400 /s
+        served = np.diff(cols["served"])[busy].sum() + np.diff(cols["lost_slots"])[busy].sum()
         assert served / (busy.sum() * 0.01) == pytest.approx(C, rel=0.02)
-        assert np.mean(cols["utilisation"][1:][busy]) == pytest.approx(1.0, abs=0.02)
+        # utilisation is the share of time the link served; a stall of the host is not
+        # service, and lost_slots counts it
+        lost_share = np.diff(cols["lost_slots"])[busy] / (C * 0.01)
+        assert np.mean(cols["utilisation"][1:][busy] + lost_share) == pytest.approx(1.0, abs=0.02)
 
 
 def test_what_pie_reads_head_sojourn_and_served(run):
