@@ -24,7 +24,7 @@ from __future__ import annotations
 import struct
 
 __all__ = ["ENCAPSULATION_LE", "point_stamped", "read_point_stamped", "clock", "diagnostic_array",
-           "CdrError"]
+           "read_diagnostic_array", "diagnostic_number", "CdrError"]
 
 #: plain CDR, little endian, no options
 ENCAPSULATION_LE = b"\x00\x01\x00\x00"
@@ -109,6 +109,67 @@ def diagnostic_array(sec: int, nanosec: int, frame_id: str, level: int, name: st
     return b"".join(parts)
 
 
+def diagnostic_number(value: str):
+    """A ``KeyValue`` value as :func:`aqm_common.interfaces.diagnostic_values` reads it: a
+    float where it parses as one, else the string."""
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def read_diagnostic_array(data: bytes) -> tuple[int, int, dict]:
+    """``(sec, nanosec, values)`` of a serialised ``diagnostic_msgs/msg/DiagnosticArray``:
+    the key/values of its first status, numbers as floats and other values as strings
+    (what :func:`aqm_common.interfaces.diagnostic_values` gives for the message object;
+    no status: an empty dict).  The frame_id, level, name, message and hardware_id are
+    skipped.
+
+    Raises :class:`CdrError` for bytes in another encapsulation or that end inside a field.
+    """
+    n = len(data)
+    if n < 16 or data[0] != 0 or data[1] not in (0, 1) or data[2] or data[3]:
+        raise CdrError(f"not plain CDR (encapsulation {bytes(data[:4]).hex()})")
+    u32 = _U32.unpack_from if data[1] == 1 else struct.Struct(">I").unpack_from
+    stamp = _STAMP if data[1] == 1 else struct.Struct(">iI")
+    # positions below are in ``data``; CDR aligns to (position - 4)
+    try:
+        sec, nanosec = stamp.unpack_from(data, 4)
+        pos = 16 + u32(data, 12)[0]                      # after the frame_id
+        pos += -pos & 3
+        (statuses,) = u32(data, pos)
+        if statuses == 0:
+            return sec, nanosec, {}
+        pos += 5                                         # the count and the level byte
+        for _ in range(3):                               # name, message, hardware_id
+            pos += -pos & 3
+            pos += 4 + u32(data, pos)[0]
+        pos += -pos & 3
+        (count,) = u32(data, pos)
+        pos += 4
+        values = {}
+        for _ in range(count):
+            pos += -pos & 3
+            length = u32(data, pos)[0]
+            key = data[pos + 4:pos + 3 + length]
+            pos += 4 + length
+            pos += -pos & 3
+            length = u32(data, pos)[0]
+            value = data[pos + 4:pos + 3 + length]
+            pos += 4 + length
+            try:
+                values[key.decode()] = float(value)
+            except ValueError:
+                values[key.decode()] = value.decode()
+    except struct.error as exc:
+        raise CdrError(f"too short for a DiagnosticArray ({n} bytes)") from exc
+    except UnicodeDecodeError as exc:
+        raise CdrError(f"a DiagnosticArray string is not UTF-8: {exc}") from exc
+    if pos > n:
+        raise CdrError(f"too short for a DiagnosticArray ({n} bytes, a string ends at {pos})")
+    return sec, nanosec, values
+
+
 #: the environment variable that puts rclpy's serialisation behind these functions
 #: (``AQM_CDR=rclpy``): the same bytes through ``rclpy.serialization`` (message objects,
 #: ``serialize_message``/``deserialize_message``), for the side by side of
@@ -138,6 +199,11 @@ def _use_rclpy() -> None:
         m = deserialize_message(bytes(data), PointStamped)
         return m.header.stamp.sec, m.header.stamp.nanosec, m.point.x, m.point.y, m.point.z
 
+    def rclpy_read_diagnostic_array(data):
+        m = deserialize_message(bytes(data), DiagnosticArray)
+        values = {} if not m.status else {kv.key: diagnostic_number(kv.value) for kv in m.status[0].values}
+        return m.header.stamp.sec, m.header.stamp.nanosec, values
+
     def rclpy_diagnostic_array(sec, nanosec, frame_id, level, name, message, hardware_id, values):
         m = DiagnosticArray()
         m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
@@ -148,7 +214,8 @@ def _use_rclpy() -> None:
 
     g = globals()
     g.update(point_stamped=rclpy_point_stamped, clock=rclpy_clock,
-             read_point_stamped=rclpy_read_point_stamped, diagnostic_array=rclpy_diagnostic_array)
+             read_point_stamped=rclpy_read_point_stamped, diagnostic_array=rclpy_diagnostic_array,
+             read_diagnostic_array=rclpy_read_diagnostic_array)
 
 
 def _select() -> None:

@@ -5,6 +5,8 @@ moves a whole loop into a namespace.  Types are standard ROS 2 interfaces only.
 See ``docs/interfaces.md`` for the rationale (stamped loop messages).
 """
 
+from aqm_common.cdr import diagnostic_number
+
 #: q(t) in packets, one message per sample period; ``header.stamp`` = sample time.
 #: geometry_msgs/msg/PointStamped, value in ``point.x`` (y = z = 0).
 QUEUE_TOPIC = "queue_length"
@@ -61,12 +63,6 @@ def diagnostic_values(msg) -> dict:
     Works on a deserialised message object (rclpy or mcap_ros2), so it needs no
     ROS import.  Values that are not numbers stay strings.
     """
-    out = {}
     if not msg.status:
-        return out
-    for kv in msg.status[0].values:
-        try:
-            out[kv.key] = float(kv.value)
-        except ValueError:
-            out[kv.key] = kv.value
-    return out
+        return {}
+    return {kv.key: diagnostic_number(kv.value) for kv in msg.status[0].values}

@@ -38,7 +38,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from . import cdr
 from .executor import make_executor
-from .interfaces import LOOP_QOS_DEPTH
+from .interfaces import LOOP_QOS_DEPTH, diagnostic_values
 from .params import ParameterError, ParamSpec, did_you_mean, validate
 from .timeutil import ns_to_stamp, stamp_to_ns
 
@@ -314,6 +314,23 @@ def read_point_stamped(data: bytes) -> tuple[int, float, float, float]:
         m = deserialize_message(data, PointStamped)
         sec, nanosec, x, y, z = m.header.stamp.sec, m.header.stamp.nanosec, m.point.x, m.point.y, m.point.z
     return stamp_to_ns(sec, nanosec), x, y, z
+
+
+def read_diagnostic_array(data: bytes) -> tuple[int, dict]:
+    """``(stamp [ns], values)`` of a serialised ``diagnostic_msgs/DiagnosticArray``: its
+    first status's key/values as :func:`aqm_common.interfaces.diagnostic_values` reads them.
+
+    :func:`aqm_common.cdr.read_diagnostic_array` for plain CDR, rclpy's
+    ``deserialize_message`` for anything else.
+    """
+    try:
+        sec, nanosec, values = cdr.read_diagnostic_array(data)
+    except cdr.CdrError:
+        from rclpy.serialization import deserialize_message
+
+        m = deserialize_message(data, DiagnosticArray)
+        sec, nanosec, values = m.header.stamp.sec, m.header.stamp.nanosec, diagnostic_values(m)
+    return stamp_to_ns(sec, nanosec), values
 
 
 class DiagnosticPublisher:

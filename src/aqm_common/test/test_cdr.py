@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from aqm_common import cdr
+from aqm_common.interfaces import diagnostic_values
 
 rclpy_serialization = pytest.importorskip("rclpy.serialization")
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
@@ -108,6 +109,64 @@ def test_diagnostic_array_bytes_are_rclpys(sec, nanosec, frame_id, level, name, 
     assert back == m
 
 
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(edge_secs, edge_nanos, edge_text, st.integers(0, 255), edge_text, edge_text, edge_text,
+       st.lists(st.tuples(edge_text, st.one_of(edge_text, edge_doubles.map(repr))), max_size=30),
+       st.integers(1, 3))
+def test_diagnostic_array_is_read_as_rclpy_deserialises_it(sec, nanosec, frame_id, level, name, message,
+                                                           hardware_id, values, statuses):
+    """The first status's key/values of rclpy's own bytes (several statuses: the others are
+    skipped), as ``diagnostic_values`` reads the deserialised object; NaN stays NaN."""
+    m = DiagnosticArray()
+    m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id = sec, nanosec, frame_id
+    m.status = [DiagnosticStatus(level=bytes([level]), name=name * (i + 1), message=message,
+                                 hardware_id=hardware_id,
+                                 values=[KeyValue(key=k, value=v) for k, v in values[i:]])
+                for i in range(statuses)]
+    want = diagnostic_values(m)
+    for data in (serialize(m), cdr.diagnostic_array(sec, nanosec, frame_id, level, name, message,
+                                                    hardware_id, values)):
+        got_sec, got_nanosec, got = cdr.read_diagnostic_array(data)
+        assert (got_sec, got_nanosec) == (sec, nanosec)
+        assert list(got) == list(want)
+        for key, value in want.items():
+            if isinstance(value, float):
+                assert isinstance(got[key], float) and bits(got[key]) == bits(value), key
+            else:
+                assert got[key] == value
+
+
+def test_diagnostic_array_without_a_status_reads_empty():
+    m = DiagnosticArray()
+    m.header.stamp.sec = 7
+    assert cdr.read_diagnostic_array(serialize(m)) == (7, 0, {})
+
+
+def test_big_endian_diagnostic_array_is_read():
+    def string(text: bytes, pos: int) -> bytes:
+        return b"\x00" * (-pos & 3) + struct.pack(">I", len(text) + 1) + text + b"\x00"
+
+    body = struct.pack(">iI", 9, 8)
+    body += string(b"f", len(body))
+    body += b"\x00" * (-len(body) & 3) + struct.pack(">I", 1) + b"\x02"
+    for text in (b"name", b"msg", b"hw"):
+        body += string(text, len(body))
+    body += b"\x00" * (-len(body) & 3) + struct.pack(">I", 2)
+    for text in (b"q", b"1.5", b"mode", b"on"):
+        body += string(text, len(body))
+    assert cdr.read_diagnostic_array(b"\x00\x00\x00\x00" + body) == (9, 8, {"q": 1.5, "mode": "on"})
+
+
+@pytest.mark.parametrize("cut", [0, 5, 15, 20, 33, -1])
+def test_a_cut_or_foreign_diagnostic_array_is_refused(cut):
+    data = cdr.diagnostic_array(1, 2, "frame", 0, "name", "message", "hw", [("key", "1.0"), ("k2", "x")])
+    assert cdr.read_diagnostic_array(data)[2] == {"key": 1.0, "k2": "x"}
+    with pytest.raises(cdr.CdrError):
+        cdr.read_diagnostic_array(data[:cut])
+    with pytest.raises(cdr.CdrError):
+        cdr.read_diagnostic_array(b"\x00\x07\x00\x00" + data[4:])
+
+
 def test_big_endian_point_stamped_is_read():
     body = struct.pack(">iII", -3, 5, 1) + b"\x00" + b"\x00" * 3 + struct.pack(">3d", 1.0, 2.0, 3.0)
     assert cdr.read_point_stamped(b"\x00\x00\x00\x00" + body) == (-3, 5, 1.0, 2.0, 3.0)
@@ -137,6 +196,9 @@ def test_rclpy_backend_gives_the_same_messages():
             "assert (m.header.stamp.sec, m.header.frame_id, m.point.x) == (3, 'x', 1.5)\n"
             "assert cdr.read_point_stamped(b)[:3] == (3, 4, 1.5)\n"
             "assert d(cdr.clock(5, 6), Clock).clock.nanosec == 6\n"
+            "assert cdr.read_diagnostic_array(cdr.diagnostic_array(1, 2, '', 1, 'n', 'm', 'h',"
+            " [('k', '0.5'), ('s', 'on')])) == (1, 2, {'k': 0.5, 's': 'on'})\n"
+            "assert cdr.read_diagnostic_array.__name__ == 'rclpy_read_diagnostic_array'\n"
             "print(len(cdr.diagnostic_array(1, 2, '', 1, 'n', 'm', 'h', [('k', '0.5')])))\n")
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "AQM_CDR": "rclpy"},
                          capture_output=True, text=True)

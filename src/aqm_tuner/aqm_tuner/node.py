@@ -83,10 +83,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_srvs.srv import Trigger
 
 from aqm_common.interfaces import (NETWORK_ESTIMATE_TOPIC, PLANT_TELEMETRY_TOPIC, RETUNE_SERVICE,
-                                   TUNER_NODE, TUNING_RESULT_TOPIC, diagnostic_values)
+                                   TUNER_NODE, TUNING_RESULT_TOPIC)
 from aqm_common.jsonutil import dumps
 from aqm_common.ros import (DiagnosticPublisher, NodeParameters, latched_qos, loop_qos,
-                            quiet_on_shutdown, run_node, time_ns)
+                            quiet_on_shutdown, read_diagnostic_array, run_node)
 from aqm_common.timeutil import ns_to_sec
 
 from . import params as tuner_params
@@ -190,16 +190,18 @@ class TunerNode(Node):
         self._plant_client = (AsyncParameterClient(self, self._plant, callback_group=self._io_group)
                               if v["hold_plant"] else None)
         topic = f"{self._plant}/{PLANT_TELEMETRY_TOPIC[2:]}"
+        # raw: the key/values read from the CDR bytes (aqm_common.cdr), not a message object
+        # of 40 KeyValues built at every sample (docs/performance.md)
         self._telemetry_sub = self.create_subscription(
             DiagnosticArray, topic, quiet_on_shutdown(self, self._on_telemetry), loop_qos(),
-            callback_group=MutuallyExclusiveCallbackGroup())
+            callback_group=MutuallyExclusiveCallbackGroup(), raw=True)
         self._adapt_worker = threading.Thread(target=self._adapt_loop, name="aqm_tuner-adapt", daemon=True)
         self._adapt_worker.start()
 
-    def _on_telemetry(self, msg) -> None:
-        """One plant sample: the estimate, ``~/network_estimate`` when due, a decision when due."""
-        stamp = time_ns(msg.header.stamp)
-        values = diagnostic_values(msg)
+    def _on_telemetry(self, data: bytes) -> None:
+        """One plant sample (its serialised DiagnosticArray): the estimate,
+        ``~/network_estimate`` when due, a decision when due."""
+        stamp, values = read_diagnostic_array(data)
         if self._last_stamp is None and values.get("samples", 1.0) > 1.0 and not self._missed_logged:
             self._missed_logged = True
             self.get_logger().warning(
