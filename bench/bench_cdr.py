@@ -12,8 +12,10 @@ process, the cost of each of those with the hand-written CDR of
   (bytes), then ``Publisher.publish(bytes)``;
 - ``object``: the message object built and ``Publisher.publish(msg)`` (rclpy converts
   and serialises in C): what a plain rclpy node does;
-- reading a ``PointStamped``: ``cdr.read_point_stamped`` against
-  ``rclpy.serialization.deserialize_message``.
+- reading a ``PointStamped`` (the controller's sample, the plant's answer) and a
+  telemetry ``DiagnosticArray`` (the tuner's): ``cdr.read_point_stamped`` and
+  ``cdr.read_diagnostic_array`` against ``rclpy.serialization.deserialize_message`` (and,
+  for the telemetry, ``interfaces.diagnostic_values`` of the object).
 
 Each publisher has one matched reliable reader (a raw subscription in a second
 process that spins rclpy's executor), so a publish is a real send; the CPU time is
@@ -47,6 +49,7 @@ def cases(node, qos):
     from rosgraph_msgs.msg import Clock
 
     from aqm_common import cdr
+    from aqm_common.interfaces import diagnostic_values
 
     q_pub = node.create_publisher(PointStamped, "bench_q", qos)
     c_pub = node.create_publisher(Clock, "bench_clock", qos)
@@ -72,6 +75,11 @@ def cases(node, qos):
         return m
 
     data = cdr.point_stamped(12, 345678, "", 101.25, 0.5, 0.0)
+    telemetry = cdr.diagnostic_array(12, 345678, "", 0, "aqm_plant", "", "aqm", values)
+
+    def read_telemetry_rclpy():
+        m = deserialize_message(telemetry, DiagnosticArray)
+        return m.header.stamp.sec, m.header.stamp.nanosec, diagnostic_values(m)
 
     def read_rclpy():
         m = deserialize_message(data, PointStamped)
@@ -109,6 +117,10 @@ def cases(node, qos):
         "PointStamped read": {
             "hand": lambda: cdr.read_point_stamped(data),
             "serialize": read_rclpy,
+        },
+        "DiagnosticArray (24 key/values) read": {
+            "hand": lambda: cdr.read_diagnostic_array(telemetry),
+            "serialize": read_telemetry_rclpy,
         },
     }
 
@@ -176,10 +188,12 @@ def main(argv: list[str] | None = None) -> int:
           "| serialize / hand |")
     print("|---|---|---|---|---|")
     per_step = {"hand": 0.0, "serialize": 0.0}
-    # per loop step: 2 PointStamped publishes, 1 Clock, 2 DiagnosticArrays, 1 PointStamped read
-    # (the encodes and the read: the publish of the bytes is the same for both)
+    # per loop step: 2 PointStamped publishes, 1 Clock, 2 DiagnosticArrays, 2 PointStamped
+    # reads (sample, answer), 1 DiagnosticArray read (the tuner's telemetry); the encodes and
+    # the reads: the publish of the bytes is the same for both
     weights = {"PointStamped encode": 2, "Clock encode": 1,
-               "DiagnosticArray (24 key/values) encode": 2, "PointStamped read": 1}
+               "DiagnosticArray (24 key/values) encode": 2, "PointStamped read": 2,
+               "DiagnosticArray (24 key/values) read": 1}
     for case, paths in got.items():
         cells = []
         for p in ("hand", "serialize", "object"):
@@ -190,12 +204,13 @@ def main(argv: list[str] | None = None) -> int:
             per_step[p] += weights.get(case, 0) * statistics.median(paths[p])
         print(f"| {case} | {' | '.join(cells)} | {ratio:.2f} |")
     print(f"per loop step, encoding and reading (2 PointStamped and 2 DiagnosticArray encodes, "
-          f"1 Clock, 1 read): hand {per_step['hand']:.0f} µs, serialize_message "
+          f"1 Clock, 2 PointStamped reads, 1 DiagnosticArray read): hand {per_step['hand']:.0f} µs, serialize_message "
           f"{per_step['serialize']:.0f} µs")
     record("loop messages per step, encode and read: hand CDR (aqm_common.cdr), CPU", per_step["hand"] / 1e3, "ms",
            None, reference="rclpy serialize_message, same messages",
            reference_value=per_step["serialize"] / 1e3, reference_unit="ms",
-           note=f"2 PointStamped + 2 DiagnosticArray (24 key/values) encodes, 1 Clock, 1 read; "
+           note=f"2 PointStamped + 2 DiagnosticArray (24 key/values) encodes, 1 Clock, "
+                f"2 PointStamped + 1 DiagnosticArray reads; "
                 f"median of {args.rounds} interleaved rounds", bench="cdr")
     node.destroy_node()
     rclpy.shutdown()
