@@ -140,6 +140,69 @@ def test_a_failing_callback_ends_spin_with_its_exception(spun):
     assert isinstance(errors[0], RuntimeError) and "on 7" in str(errors[0])
 
 
+def test_services_and_new_entities_while_a_stream_keeps_it_busy(spun):
+    """The services are in one wait of every SERVICES_PERIOD while the loop's traffic keeps the
+    executor busy: each request is answered within a second while the stream goes on, and a
+    subscription made from another thread meanwhile gets its messages (the plan is checked
+    after the executor's wake)."""
+    ex, node, start, errors = spun
+    pub = node.create_publisher(Int32, "stream", 1000)
+    got, later = [], []
+    node.create_subscription(Int32, "stream", lambda m: got.append(m.data), 1000)
+    node.create_service(Trigger, "ask", lambda req, res: setattr(res, "success", True) or res)
+    client = node.create_client(Trigger, "ask")
+    start()
+    assert client.wait_for_service(10) and wait_until(lambda: pub.get_subscription_count() == 1, 10)
+    stop = threading.Event()
+
+    def stream():
+        i = 0
+        while not stop.is_set():
+            pub.publish(Int32(data=i))
+            i += 1
+            time.sleep(0.0005)
+    feeder = threading.Thread(target=stream, daemon=True)
+    feeder.start()
+    try:
+        for _ in range(10):
+            before = len(got)
+            future = client.call_async(Trigger.Request())
+            assert wait_until(future.done, 1.0), "a service request was not answered within 1 s"
+            assert future.result().success and len(got) > before
+        node.create_subscription(Int32, "stream", lambda m: later.append(m.data), 1000)
+        assert wait_until(lambda: len(later) > 10, 10), "a subscription made while busy got nothing"
+    finally:
+        stop.set()
+        feeder.join(5)
+    assert not errors
+
+
+def test_the_context_shut_down_ends_spin(context):
+    """A context shut down elsewhere wakes the executor: spin ends (as rclpy's, with
+    ExternalShutdownException or by returning), also while a timer keeps it busy."""
+    from rclpy.executors import ExternalShutdownException
+
+    node = rclpy.create_node("exec_ctx", context=context)
+    node.create_timer(0.001, lambda: None)
+    ex = LoopExecutor(context=context)
+    ex.add_node(node)
+    ended = []
+
+    def spin():
+        try:
+            ex.spin()
+            ended.append("returned")
+        except ExternalShutdownException:
+            ended.append("external")
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    time.sleep(0.2)
+    rclpy.shutdown(context=context)
+    thread.join(5)
+    assert not thread.is_alive() and ended
+    ex.shutdown()
+
+
 def test_shutdown_from_another_thread_ends_spin(context):
     node = rclpy.create_node("exec_stop", context=context)
     node.create_timer(0.005, lambda: None)

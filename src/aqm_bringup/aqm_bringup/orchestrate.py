@@ -375,12 +375,16 @@ class StackRun:
             self._tuner_pushed.set()
 
     def _telemetry_decimation(self) -> int:
+        """The plant's ``telemetry_decimation`` in this run's config (1 for a config the
+        nodes will refuse: they say what is wrong with it, by name)."""
+        from aqm_common.params import ParameterError
+
         from .stack_config import load_stack_config
 
         try:
             return int(load_stack_config(self.config_path, self.overrides).plant
                        .get("telemetry_decimation", 1))
-        except Exception:    # the nodes will say what is wrong with the config
+        except ParameterError:
             return 1
 
     def _poll_telemetry(self) -> None:

@@ -21,7 +21,11 @@ does with three differences of cost, and one of timing:
   no node gains or loses an entity (checked at every wait by identity, in C); the
   QoS-event waitables (incompatible QoS, incompatible type: a pair for every publisher
   and subscription) are waited on once every :data:`EVENTS_PERIOD` (0.1 s) instead of
-  at every wait, so such an event is handled up to 0.1 s later;
+  at every wait, so such an event is handled up to 0.1 s later; the services (six
+  parameter services and a type-description service per node) are waited on once every
+  :data:`SERVICES_PERIOD` (10 ms) while the loop's traffic keeps the executor busy, so a
+  request waits up to 10 ms more (an idle executor waits on them at once: the wait without
+  them is bounded to the period's end, the next one holds them);
 - a ready subscription, timer or service whose callback is a plain function is
   taken and called directly, without a Task; everything else (clients' responses,
   guard conditions, QoS events, coroutine callbacks, the tasks that futures' done
@@ -57,6 +61,12 @@ __all__ = ["LoopExecutor", "make_executor", "EXECUTOR_ENV"]
 _SUB, _TIMER, _SERVICE, _SLOW = 0, 1, 2, 3
 #: [s] the QoS-event waitables are in one wait of every this long (see LoopExecutor._wait)
 EVENTS_PERIOD = 0.1
+#: [s] the services (every node's six parameter services and its type-description
+#: service) are in one wait of every this long (see LoopExecutor._wait)
+SERVICES_PERIOD = 0.01
+#: [s] the plan (entities, wait set) is checked against the nodes at least every this long,
+#: also without a wake of the executor (see LoopExecutor._current_plan)
+PLAN_CHECK_PERIOD = 1.0
 
 
 def _timeout_nsec(timeout_sec) -> int:
@@ -68,8 +78,9 @@ def _timeout_nsec(timeout_sec) -> int:
 class _Plan:
     """The entities of one set of nodes and the wait set that holds them."""
 
-    __slots__ = ("key", "wait_set", "handles", "subs", "timers", "clients", "services", "guards",
-                 "waitables", "order", "index", "node_guards")
+    __slots__ = ("key", "wait_set", "handles", "service_handles", "sub_handles", "client_handles",
+                 "timer_handles", "guard_handles", "wake_pointers", "subs", "timers", "clients",
+                 "services", "guards", "waitables", "order", "index", "node_guards")
 
     def __init__(self, key, executor: "LoopExecutor", nodes) -> None:
         self.key = key
@@ -91,10 +102,22 @@ class _Plan:
                                        count.num_events, executor.context.handle)
         #: what is entered (its use count held) during a wait, as rclpy's executor does, so
         #: that an entity destroyed meanwhile by another thread is destroyed after the wait
+        #: (the services' only in the waits that hold them)
         self.handles = ([s.handle for s, _ in self.subs] + [c.handle for c, _ in self.clients]
-                        + [s.handle for s, _ in self.services] + [t.handle for t, _ in self.timers]
-                        + [g.handle for g, _ in self.guards]
+                        + [t.handle for t, _ in self.timers] + [g.handle for g, _ in self.guards]
                         + [executor._guard.handle, executor._sigint_gc.handle])
+        self.service_handles = [s.handle for s, _ in self.services]
+        #: what is added to the wait set, in rclpy's order (the executor's two guard
+        #: conditions last)
+        self.sub_handles = [s.handle for s, _ in self.subs]
+        self.client_handles = [c.handle for c, _ in self.clients]
+        self.timer_handles = [t.handle for t, _ in self.timers]
+        self.guard_handles = ([g.handle for g, _ in self.guards]
+                              + [executor._guard.handle, executor._sigint_gc.handle])
+        #: the executor's guard (``wake()``: an entity made or destroyed, a node added or
+        #: removed, the context shut down, ``shutdown()``) and its SIGINT guard condition
+        self.wake_pointers = frozenset((executor._guard.handle.pointer,
+                                        executor._sigint_gc.handle.pointer))
         #: per node, in rclpy's order: (kind, pointer kind, entity, node)
         self.order = []
         for node in nodes:
@@ -135,6 +158,10 @@ class LoopExecutor(SingleThreadedExecutor):
         self._plan: _Plan | None = None
         self._ready: deque = deque()
         self._events_waited = -float("inf")
+        self._services_waited = -float("inf")
+        #: set when a wait saw the executor woken: the next wait checks the plan
+        self._plan_stale = True
+        self._plan_checked = -float("inf")
         self._num_threads = num_threads
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
@@ -144,20 +171,30 @@ class LoopExecutor(SingleThreadedExecutor):
 
     # ------------------------------------------------------------------ the wait set
     def _current_plan(self) -> _Plan:
-        nodes = self.get_nodes()
-        key = tuple((n, tuple(n._subscriptions), tuple(n._timers), tuple(n._clients),
-                     tuple(n._services), tuple(n._guards), tuple(n.waitables)) for n in nodes)
+        """The plan, checked against the nodes' entities after a wake of the executor (every
+        rclpy node wakes its executor when it makes or destroys an entity, and the executor
+        wakes when a node is added or removed) and at least every :data:`PLAN_CHECK_PERIOD` s."""
         plan = self._plan
-        if plan is None or plan.key != key:
-            plan = self._plan = _Plan(key, self, nodes)
+        now = time.monotonic()
+        if plan is None or self._plan_stale or now - self._plan_checked >= PLAN_CHECK_PERIOD:
+            nodes = self.get_nodes()
+            key = tuple((n, tuple(n._subscriptions), tuple(n._timers), tuple(n._clients),
+                         tuple(n._services), tuple(n._guards), tuple(n.waitables)) for n in nodes)
+            if plan is None or plan.key != key:
+                plan = self._plan = _Plan(key, self, nodes)
+            self._plan_stale = False
+            self._plan_checked = now
         return plan
 
     def _wait(self, timeout_sec) -> None:
         """One wait; the ready entities are queued in rclpy's order.
 
         The QoS-event waitables (a pair for every publisher and subscription, each four
-        Python calls per wait) are waited on once every :data:`EVENTS_PERIOD` s, the other
-        waits are bounded to the next such one: an event is handled at most that late.
+        Python calls per wait) are waited on once every :data:`EVENTS_PERIOD` s, the
+        services (21 of the 37 entities of the one-process stack; each costs the wait in
+        rmw_fastrtps an attach and a detach) once every :data:`SERVICES_PERIOD` s; the other
+        waits are bounded to the next such one: an event is handled at most
+        ``EVENTS_PERIOD``, a service request ``SERVICES_PERIOD`` late.
         """
         if self._is_shutdown:
             raise ShutdownException()
@@ -165,15 +202,23 @@ class LoopExecutor(SingleThreadedExecutor):
         ws = plan.wait_set
         now = time.monotonic()
         events = now - self._events_waited >= EVENTS_PERIOD
+        services = events or now - self._services_waited >= SERVICES_PERIOD
         timeout = -1 if timeout_sec is None or timeout_sec < 0 else timeout_sec
         if not events and plan.waitables:
             left = EVENTS_PERIOD - (now - self._events_waited)
+            timeout = left if timeout < 0 else min(timeout, left)
+        if not services and plan.services:
+            left = SERVICES_PERIOD - (now - self._services_waited)
             timeout = left if timeout < 0 else min(timeout, left)
         entered = []
         try:
             for h in plan.handles:
                 h.__enter__()
                 entered.append(h)
+            if services:
+                for h in plan.service_handles:
+                    h.__enter__()
+                    entered.append(h)
             if events:
                 for w, _ in plan.waitables:
                     w.__enter__()
@@ -189,18 +234,18 @@ class LoopExecutor(SingleThreadedExecutor):
         queue = self._ready
         try:
             ws.clear_entities()
-            for s, _ in plan.subs:
-                ws.add_subscription(s.handle)
-            for c, _ in plan.clients:
-                ws.add_client(c.handle)
-            for s, _ in plan.services:
-                ws.add_service(s.handle)
-            for t, _ in plan.timers:
-                ws.add_timer(t.handle)
-            for g, _ in plan.guards:
-                ws.add_guard_condition(g.handle)
-            ws.add_guard_condition(self._guard.handle)
-            ws.add_guard_condition(self._sigint_gc.handle)
+            for h in plan.sub_handles:
+                ws.add_subscription(h)
+            for h in plan.client_handles:
+                ws.add_client(h)
+            if services:
+                for h in plan.service_handles:
+                    ws.add_service(h)
+                self._services_waited = now
+            for h in plan.timer_handles:
+                ws.add_timer(h)
+            for h in plan.guard_handles:
+                ws.add_guard_condition(h)
             if events:
                 for w, _ in plan.waitables:
                     w.add_to_wait_set(ws)
@@ -208,17 +253,19 @@ class LoopExecutor(SingleThreadedExecutor):
             ws.wait(_timeout_nsec(timeout))
             if self._is_shutdown:
                 raise ShutdownException()
-            if not self.context.ok():
-                raise ExternalShutdownException()
+            guards_ready = ws.get_ready_entities("guard_condition")
+            if not plan.wake_pointers.isdisjoint(guards_ready):
+                # woken: entities may have changed, the context may have been shut down
+                self._plan_stale = True
+                if not self.context.ok():
+                    raise ExternalShutdownException()
             hits = []
             for kind, table in plan.index.items():
-                if table:
+                if table and (services or kind != "service"):
                     for ptr in ws.get_ready_entities(kind):
                         i = table.get(ptr)
                         if i is not None:
                             hits.append(i)
-            if plan.node_guards:
-                guards_ready = set(ws.get_ready_entities("guard_condition"))
             if events:
                 for w, node in plan.waitables:
                     if w.is_ready(ws):
@@ -241,6 +288,15 @@ class LoopExecutor(SingleThreadedExecutor):
             queue.append((kind, entity, node))
 
     # ------------------------------------------------------------------ running
+    def spin(self) -> None:
+        """rclpy's ``spin`` without its ``context.ok()`` before every callback: a shut-down
+        context wakes the executor, and the wait that sees the wake raises
+        ``ExternalShutdownException`` (as rclpy's wait does)."""
+        if not self.context.ok():
+            return
+        while not self._is_shutdown:
+            self._spin_once_impl(None)
+
     def _run_tasks(self) -> bool:
         """Run the tasks rclpy's machinery queued (done callbacks of futures, coroutines)."""
         with self._tasks_lock:
