@@ -21,6 +21,9 @@ $(STAMP): requirements.txt $(wildcard src/*/setup.py src/*/setup.cfg src/*/packa
 	@echo "installing ROS 2 Jazzy (rclpy, messages) and the Python dependencies into $(VENV) ..."
 	$(PY) -m pip install -qq --progress-bar off -r requirements.txt
 	$(PY) -m pip install -qq --no-deps $(foreach p,$(PKGS),-e $(p))
+	@# the bytecode of the editable packages, as pip writes it for the installed ones: every
+	@# node process would compile them from source where PYTHONDONTWRITEBYTECODE is set
+	$(PY) -m compileall -q $(PKGS)
 	@touch $(STAMP)
 
 venv: $(STAMP)
