@@ -32,15 +32,15 @@ from dataclasses import replace
 
 from aqm_common.params import ParameterError, ParamSpec, validate
 
-from aqm_tuner.calibration import NETWORK_CHOICES
-from aqm_tuner.params import TUNER_PARAMS
+from aqm_tuner.network_params import NETWORK_CHOICES
+from aqm_tuner.params import OWN_PARAMS
 from aqm_tuner.profiles import PROFILES, profile as named_profile
 from aqm_common.text import fmt, key_value_table
 from aqm_tuner.report import design_rows
 
 # the tuner node's parameter table is the one definition of these values and ranges; the
 # CLI's loop defaults are 0, the paper's continuous PID (the node designs for its digital loop)
-_TUNER = {s.name: s for s in TUNER_PARAMS}
+_TUNER = {s.name: s for s in OWN_PARAMS}     # the self-tuning ones are not the design's
 NETWORK = tuple(_TUNER[n] for n in ("N", "C", "Tp", "q0"))
 LOOP = tuple(replace(_TUNER[n], default=0.0) for n in ("sample_period", "latency", "derivative_filter_tc"))
 #: the plant description's calibration (every verb) and the cost's noise term (design, evaluate)

@@ -14,7 +14,6 @@ that names the parameter, the value and the allowed range, e.g.::
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
@@ -214,6 +213,8 @@ def did_you_mean(name: str, known: Iterable[str]) -> str:
     same = [k for k in known if k.lower() == name.lower()]
     if same:
         return f" (did you mean {same[0]!r}?)"
+    import difflib                     # here: only a refusal needs it (start-up of `aqm design`)
+
     close = difflib.get_close_matches(name, known, n=1)
     if not close:
         lower = {k.lower(): k for k in known}

@@ -38,6 +38,7 @@ from aqm_common.params import ParameterError, ParamSpec, validate
 
 from .identify import Estimate, FrequencyResponse, Multisine
 from .linear_model import DOMAIN, OperatingPoint, operating_point
+from .network_params import NETWORK_CHOICES
 
 __all__ = ["FORMAT", "VERSION", "READS", "NETWORK_CHOICES", "Calibration", "load_calibration",
            "calibration_from_dict", "make_calibration", "RANGES", "DESIGN_KEYS"]
@@ -47,9 +48,6 @@ FORMAT = "aqm-calibration"
 #: the schema version this code writes (and the versions it reads)
 VERSION = 2
 READS = (1, 2)
-#: which network a design from a calibration is for: the one the router measured (the
-#: file's ``network``) or the one the user told
-NETWORK_CHOICES = ("measured", "told")
 #: the values a calibration gives the design, by the design's parameter names
 DESIGN_KEYS = ("gain_factor", "extra_delay", "noise_rms")
 #: the two models fitted (:func:`aqm_tuner.identify.plant_response`), as the file names them

@@ -25,3 +25,8 @@ NETWORK_PARAMS = [
     ParamSpec("q0", 100.0, "desired queue length (operating point; pushed as the controller's "
               "q_ref)" + DOMAIN_NOTE, "packets", min=0.0, min_exclusive=True),
 ]
+
+#: which network a design from a calibration is for: the one the router measured (the
+#: calibration file's ``network``) or the one the user told (here, not in
+#: :mod:`aqm_tuner.calibration`, so that ``aqm design``'s parser does not import that)
+NETWORK_CHOICES = ("measured", "told")

@@ -19,7 +19,6 @@ from typing import Any, Mapping
 from aqm_common.params import ParamSpec
 from aqm_pid_controller.params import SPECS as _CONTROLLER_SPECS
 
-from .adapt import ADAPT_PARAMS, check_adapt_values
 from .cost import DEFAULT_W1, DEFAULT_W2
 from .linear_model import DOMAIN
 from .network_params import NETWORK_PARAMS
@@ -40,7 +39,9 @@ _CMAX = _D.weight_coefficient_max
 _WEIGHT_NOTE = (f"descending powers of s; coefficients in [-{_CMAX:g}, {_CMAX:g}], corner "
                 f"frequencies in [{_D.corner_min:g}, {_D.corner_max:g}] rad/s (the design domain)")
 
-TUNER_PARAMS = [
+#: the tuner's parameters without the self-tuning ones (the design's own: ``aqm design``
+#: reads its specs here without importing :mod:`aqm_tuner.adapt`)
+OWN_PARAMS = [
     *NETWORK_PARAMS,
     ParamSpec("coefficients", "derived", "plant coefficient convention: 'derived' (exact "
               "linearisation, W0*R0^2 s^3) or 'paper' (the paper's numeric B(s), W0*R0 s^3)",
@@ -103,9 +104,20 @@ TUNER_PARAMS = [
     ParamSpec("push_timeout", 5.0, "how long a push may take before it counts as failed",
               "s (wall)", min=0.1, max=120.0),
 ]
-#: self-tuning (issue 17): the online estimate, the retune policy, the wrong-network guard and
-#: their wiring (aqm_tuner.adapt; docs/tuning.md section 17)
-TUNER_PARAMS += ADAPT_PARAMS
+
+
+def __getattr__(name: str):
+    """``TUNER_PARAMS``: :data:`OWN_PARAMS` and the self-tuning parameters (issue 17: the
+    online estimate, the retune policy, the wrong-network guard and their wiring;
+    :mod:`aqm_tuner.adapt`, docs/tuning.md section 17), made at the first use, so that
+    importing this module does not import the estimator (``aqm design``'s start-up)."""
+    if name == "TUNER_PARAMS":
+        global TUNER_PARAMS
+        from .adapt import ADAPT_PARAMS
+
+        TUNER_PARAMS = OWN_PARAMS + ADAPT_PARAMS
+        return TUNER_PARAMS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None) -> str | None:
@@ -157,6 +169,8 @@ def check(candidate: Mapping[str, Any], changed: Mapping[str, Any] | None = None
     except (ValueError, ArithmeticError) as exc:
         return str(exc)
     # the self-tuning values (aqm_tuner.adapt): each in range, the windows fit the sample period
+    from .adapt import check_adapt_values
+
     return check_adapt_values(candidate, float(candidate["sample_period"]))
 
 
