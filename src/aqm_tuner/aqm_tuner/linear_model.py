@@ -548,15 +548,14 @@ class CharacteristicParts:
         """
         s = np.asarray(s, dtype=complex)
         out = [[None] * 4 for _ in range(up_to + 1)]
-        for idx, part in enumerate((self.F, self.A0, self.A1, self.A2)):
+        exps = {}                       # exp(-h s) once per delay (F and A0 share R0)
+        for idx, part in enumerate(self._coefficient_chains(up_to)):
             acc = [np.zeros_like(s) for _ in range(up_to + 1)]
-            for h, c in part:
-                e = np.exp(-h * s)
-                vals = []
-                cj = np.asarray(c, float)
-                for j in range(up_to + 1):
-                    vals.append(np.polyval(cj, s) if cj.size else np.zeros_like(s))
-                    cj = np.polyder(cj) if cj.size > 1 else np.zeros(0)
+            for h, chain in part:
+                e = exps.get(h)
+                if e is None:
+                    e = exps[h] = np.exp(-h * s)
+                vals = [np.polyval(cj, s) if cj.size else np.zeros_like(s) for cj in chain]
                 for k in range(up_to + 1):
                     tot = vals[0] * (-h) ** k
                     for j in range(1, k + 1):
@@ -569,6 +568,27 @@ class CharacteristicParts:
     def max_delay(self) -> float:
         """The largest delay of any term [s]."""
         return max(h for part in (self.F, self.A0, self.A1, self.A2) for h, _ in part)
+
+    def _coefficient_chains(self, up_to: int):
+        """Per part (F, A0, A1, A2), per term: (delay, (p, p', ..., p^(up_to))) as float
+        arrays (empty past the degree), made once per ``up_to``: the parts do not change
+        between calls (max_decay's determinant and its root refinement call
+        :meth:`derivatives` a dozen times)."""
+        cache = self.__dict__.setdefault("_chains", {})     # not a field: frozen, eq, hash unaffected
+        got = cache.get(up_to)
+        if got is None:
+            parts = []
+            for part in (self.F, self.A0, self.A1, self.A2):
+                terms = []
+                for h, c in part:
+                    chain, cj = [], np.asarray(c, float)
+                    for _ in range(up_to + 1):
+                        chain.append(cj)
+                        cj = np.polyder(cj) if cj.size > 1 else np.zeros(0)
+                    terms.append((h, tuple(chain)))
+                parts.append(tuple(terms))
+            got = cache[up_to] = tuple(parts)
+        return got
 
 
 def loop_model(N, C, Tp, q0, *, coefficients: str = "derived", sample_period: float = 0.0,
