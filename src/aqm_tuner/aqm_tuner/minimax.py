@@ -269,14 +269,16 @@ def minimise_psi(evaluator, x0, *, free=(True, True, True), lower=None, upper=No
     converged = False
     stalled = False
     it = 0
+    at_x = None          # the peaks' and the limit's derivatives at x (x and R unchanged after a rejected step)
     for it in range(1, max_iterations + 1):
-        om = merge(R.peak_omegas)
-        f, G, H = evaluator.peak_derivatives(x, om)
+        if at_x is None:
+            om0 = merge(R.peak_omegas)
+            at_x = (om0, *evaluator.peak_derivatives(x, om0), evaluator.limit_derivatives(x))
+        om, f, G, H, lim = at_x
         if memory.size:
             fm, Gm, Hm = evaluator.derivatives(x, memory)
             f, G, H = np.append(f, fm), np.vstack([G, Gm]), np.concatenate([H, Hm])
             om = np.append(om, memory)
-        lim = evaluator.limit_derivatives(x)
         if lim is not None and np.isfinite(lim[0]):
             f = np.append(f, lim[0])
             G = np.vstack([G, lim[1][None, :]])
@@ -333,6 +335,7 @@ def minimise_psi(evaluator, x0, *, free=(True, True, True), lower=None, upper=No
             if ok:
                 memory = np.zeros(0)
                 x, R, F = xt, Rt, Rt.psi
+                at_x = None
                 if join is not None and F <= join[1] * (1 + 1e-6) \
                         and np.linalg.norm((x - join[0]) / S) < 1e-3:
                     return MinimaxResult(x=x, psi=R, iterations=it, evaluations=n_eval,
