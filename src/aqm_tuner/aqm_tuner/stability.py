@@ -753,12 +753,13 @@ def _phase_steps(model: LoopModel, X: np.ndarray, w: np.ndarray, fd=None):
     phi = np.concatenate([(X[:, 0] / 2.0).astype(complex)[:, None], phi], axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         dphi = np.angle(phi[:, 1:] / phi[:, :-1])
-    return dphi, L[:, -1]
+    return dphi, L[:, -1], phi
 
 
-def _refined_change(model: LoopModel, x, w0: np.ndarray, dphi: np.ndarray, depth: int = 4):
+def _refined_change(model: LoopModel, x, w0: np.ndarray, phi0: np.ndarray, depth: int = 4):
     """Total phase change of iota (1 + L) for one row over [0, w0[-1]], subdividing the
-    intervals with large steps (the value at w = 0 is its limit r0 / 2)."""
+    intervals with large steps (the value at w = 0 is its limit r0 / 2); ``phi0``: the
+    row's values at 0 and w0 (:func:`_phase_steps`), only the subdivisions are new."""
     r0 = x[0]
 
     def phi_at(ws):
@@ -770,7 +771,7 @@ def _refined_change(model: LoopModel, x, w0: np.ndarray, dphi: np.ndarray, depth
         return out
 
     wfull = np.concatenate([[0.0], w0])
-    return unwrapped_phase_change(phi_at, wfull, phi_at(wfull), depth=depth)
+    return unwrapped_phase_change(phi_at, wfull, phi0, depth=depth)
 
 
 def nyquist_counts(model: LoopModel, X, *, data: FrequencyData | None = None) -> np.ndarray:
@@ -809,11 +810,11 @@ def nyquist_counts(model: LoopModel, X, *, data: FrequencyData | None = None) ->
         w = band_grid(model, w_end, per_period=24, n_log=48)
     else:
         w = data.omega
-    dphi, L_end = _phase_steps(model, X, w, data)
+    dphi, L_end, phi = _phase_steps(model, X, w, data)
     delta = dphi.sum(axis=1)
     rough = ~np.all(np.abs(dphi) < np.pi / 3, axis=1)
     for i in np.nonzero(rough & (X[:, 0] != 0))[0]:
-        delta[i] = _refined_change(model, X[i], w, dphi[i])
+        delta[i] = _refined_change(model, X[i], w, phi[i])
     theta_end = 0.0 if digital else np.pi / 2
     if not digital:
         delta = delta - np.angle(1.0 + L_end)     # tail: |L| < 1/2, arg(1 + L) returns to 0
