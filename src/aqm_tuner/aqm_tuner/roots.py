@@ -86,6 +86,27 @@ class QuasiPolynomial:
         return tuple((h, c, np.polyder(c) if c.size > 1 else np.zeros(1), np.abs(c))
                      for h, c in zip(self.delays, self.coeffs))
 
+    def value_and_terms(self, s):
+        """chi(s), as :meth:`__call__`, and the terms' (h_k, p_k', p_k(s), exp(-s h_k)) for
+        :meth:`derivative_from` (Newton needs chi' at the same s: the same values, once)."""
+        s = np.asarray(s, dtype=complex)
+        out = np.zeros_like(s)
+        terms = []
+        for h, c, dc, _ in self._derivative_terms:
+            pc, e = np.polyval(c, s), np.exp(-h * s)
+            terms.append((h, dc, pc, e))
+            out = out + pc * e
+        return out, terms
+
+    @staticmethod
+    def derivative_from(s, terms):
+        """chi'(s), as :meth:`derivative`, from :meth:`value_and_terms` at the same s."""
+        s = np.asarray(s, dtype=complex)
+        out = np.zeros_like(s)
+        for h, dc, pc, e in terms:
+            out = out + (np.polyval(dc, s) - h * pc) * e
+        return out
+
     def derivative(self, s):
         """chi'(s) = sum_k (p_k'(s) - h_k p_k(s)) exp(-s h_k)."""
         s = np.asarray(s, dtype=complex)
@@ -179,14 +200,14 @@ def _newton(qp: QuasiPolynomial, s0: np.ndarray, iterations: int = 30, deflate=(
     tiny = np.zeros(s.shape, bool)
     known = np.asarray(deflate, dtype=complex)
     for it in range(iterations + 1):
-        f = qp(s)
+        f, terms = qp.value_and_terms(s)
         # a tiny residual counts from the second iterate on that has it: one more step
         # from such a point lands on a simple root to rounding level
         was, tiny = tiny, np.abs(f) <= ROOT_BACKWARD_ERROR * qp.magnitude(s)
         ok = small | (tiny & was)
         if ok.all() or it == iterations:
             break
-        df = qp.derivative(s)
+        df = qp.derivative_from(s, terms)
         if known.size:
             with np.errstate(divide="ignore", invalid="ignore"):
                 df = df - f * np.sum(1.0 / (s[..., None] - known), axis=-1)
