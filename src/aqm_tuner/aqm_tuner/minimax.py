@@ -269,7 +269,8 @@ def minimise_psi(evaluator, x0, *, free=(True, True, True), lower=None, upper=No
     converged = False
     stalled = False
     it = 0
-    at_x = None          # the peaks' and the limit's derivatives at x (x and R unchanged after a rejected step)
+    # the peaks' and the limit's derivatives at x (x and R are unchanged after a rejected step)
+    at_x = None
     for it in range(1, max_iterations + 1):
         if at_x is None:
             om0 = merge(R.peak_omegas)
