@@ -249,3 +249,22 @@ def test_make_executor_default_and_rclpy(context, monkeypatch):
     monkeypatch.setenv(EXECUTOR_ENV, "events")
     with pytest.raises(ValueError, match="AQM_EXECUTOR='events'.*'loop'.*'rclpy'"):
         make_executor(context=context)
+
+
+def test_every_node_process_takes_make_executors_choice(monkeypatch):
+    """The three node processes' executors come from ``make_executor`` (LoopExecutor; the
+    tuner's with its pool for the reentrant ~/retune; the plant and the controller take
+    run_node's default, which is make_executor): the tuner once ran rclpy's
+    MultiThreadedExecutor whatever AQM_EXECUTOR said, 0.75 ms of CPU per loop step."""
+    import aqm_pid_controller.node as controller
+    import aqm_plant.node as plant
+    import aqm_tuner.node as tuner
+
+    for module, want in ((tuner, {"reentrant": True}), (controller, {}), (plant, {})):
+        got = {}
+        if hasattr(module, "make_executor"):
+            monkeypatch.setattr(module, "make_executor", lambda **kw: kw)
+        monkeypatch.setattr(module, "run_node", lambda *a, executor_factory=None, **kw:
+                            got.setdefault("executor", executor_factory() if executor_factory else {}))
+        module.main([])
+        assert got["executor"] == want, module.__name__

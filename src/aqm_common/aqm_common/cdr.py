@@ -146,17 +146,19 @@ def read_diagnostic_array(data: bytes) -> tuple[int, int, dict]:
             pos += 4 + u32(data, pos)[0]
         pos += -pos & 3
         (count,) = u32(data, pos)
-        pos += 4
+        pos += 4                   # aligned: the strings below start at multiples of 4
+        end = pos
         values = {}
         for _ in range(count):
-            pos += -pos & 3
+            # a string at an aligned pos: its length, its bytes, the NUL; the next string at
+            # the next multiple of 4 (the header is 4 bytes, so data's alignment is CDR's)
             length = u32(data, pos)[0]
             key = data[pos + 4:pos + 3 + length]
-            pos += 4 + length
-            pos += -pos & 3
+            pos = (pos + length + 7) & -4
             length = u32(data, pos)[0]
-            value = data[pos + 4:pos + 3 + length]
-            pos += 4 + length
+            end = pos + 4 + length
+            value = data[pos + 4:end - 1]
+            pos = (end + 3) & -4
             try:
                 values[key.decode()] = float(value)
             except ValueError:
@@ -165,8 +167,8 @@ def read_diagnostic_array(data: bytes) -> tuple[int, int, dict]:
         raise CdrError(f"too short for a DiagnosticArray ({n} bytes)") from exc
     except UnicodeDecodeError as exc:
         raise CdrError(f"a DiagnosticArray string is not UTF-8: {exc}") from exc
-    if pos > n:
-        raise CdrError(f"too short for a DiagnosticArray ({n} bytes, a string ends at {pos})")
+    if end > n:
+        raise CdrError(f"too short for a DiagnosticArray ({n} bytes, a string ends at {end})")
     return sec, nanosec, values
 
 

@@ -18,7 +18,9 @@ ignores callback groups (docs/performance.md, "Tried").
 does with three differences of cost, and one of timing:
 
 - the entities, their handles and the wait set are built once and reused while
-  no node gains or loses an entity (checked at every wait by identity, in C); the
+  no node gains or loses an entity (checked by identity after every wait that saw the
+  executor woken, which rclpy nodes do at every entity they make or destroy, and at
+  least every :data:`PLAN_CHECK_PERIOD`); the
   QoS-event waitables (incompatible QoS, incompatible type: a pair for every publisher
   and subscription) are waited on once every :data:`EVENTS_PERIOD` (0.1 s) instead of
   at every wait, so such an event is handled up to 0.1 s later; the services (six
@@ -100,20 +102,18 @@ class _Plan:
         self.wait_set = _rclpy.WaitSet(count.num_subscriptions, count.num_guard_conditions,
                                        count.num_timers, count.num_clients, count.num_services,
                                        count.num_events, executor.context.handle)
-        #: what is entered (its use count held) during a wait, as rclpy's executor does, so
-        #: that an entity destroyed meanwhile by another thread is destroyed after the wait
-        #: (the services' only in the waits that hold them)
-        self.handles = ([s.handle for s, _ in self.subs] + [c.handle for c, _ in self.clients]
-                        + [t.handle for t, _ in self.timers] + [g.handle for g, _ in self.guards]
-                        + [executor._guard.handle, executor._sigint_gc.handle])
-        self.service_handles = [s.handle for s, _ in self.services]
         #: what is added to the wait set, in rclpy's order (the executor's two guard
         #: conditions last)
         self.sub_handles = [s.handle for s, _ in self.subs]
         self.client_handles = [c.handle for c, _ in self.clients]
+        self.service_handles = [s.handle for s, _ in self.services]
         self.timer_handles = [t.handle for t, _ in self.timers]
         self.guard_handles = ([g.handle for g, _ in self.guards]
                               + [executor._guard.handle, executor._sigint_gc.handle])
+        #: what is entered (its use count held) during a wait, as rclpy's executor does, so
+        #: that an entity destroyed meanwhile by another thread is destroyed after the wait
+        #: (the services' only in the waits that hold them)
+        self.handles = self.sub_handles + self.client_handles + self.timer_handles + self.guard_handles
         #: the executor's guard (``wake()``: an entity made or destroyed, a node added or
         #: removed, the context shut down, ``shutdown()``) and its SIGINT guard condition
         self.wake_pointers = frozenset((executor._guard.handle.pointer,

@@ -75,13 +75,13 @@ import rclpy.logging
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 
+from aqm_common.executor import make_executor
 from aqm_common.interfaces import (NETWORK_ESTIMATE_TOPIC, PLANT_TELEMETRY_TOPIC, RETUNE_SERVICE,
                                    TUNER_NODE, TUNING_RESULT_TOPIC)
 from aqm_common.jsonutil import dumps
@@ -550,7 +550,9 @@ class TunerNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node(TunerNode, args, executor_factory=lambda: MultiThreadedExecutor(num_threads=4))
+    # LoopExecutor, its reentrant callbacks (~/retune waits for its push) in a pool of 4
+    # (rclpy's MultiThreadedExecutor(4) with AQM_EXECUTOR=rclpy)
+    return run_node(TunerNode, args, executor_factory=lambda: make_executor(reentrant=True))
 
 
 if __name__ == "__main__":
