@@ -357,13 +357,20 @@ def main(argv: list[str] | None = None) -> int:
         cpu = [x["cpu_ms_per_step"] for x in runs]
         start = [x["startup_s"] for x in runs]
         complete = all(x["complete"] for x in runs)
-        print(f"  K = {k:2d}: {med(rate):.0f} ({spread(rate)}) loop steps/s in all, {med(cpu):.3f} "
-              f"({spread(cpu, '.3f')}) ms CPU per loop step, start-up {med(start):.2f} s; "
-              + ("every loop recorded completely" if complete else "RECORDING INCOMPLETE"))
+        windows = sum(1 for r in rate if r is not None)
+        # a round has no figure when no two samplings of the process tree fell inside the
+        # stretch where all K loops ran (a loop that ends before the last one starts)
+        none = "" if windows == len(runs) else (
+            f"; {len(runs) - windows} of {len(runs)} rounds without a stretch where all {k} loops ran")
+        print(f"  K = {k:2d}: {_num(med(rate), '.0f')} ({spread(rate)}) loop steps/s in all, "
+              f"{_num(med(cpu), '.3f')} ({spread(cpu, '.3f')}) ms CPU per loop step, start-up "
+              f"{_num(med(start), '.2f')} s; "
+              + ("every loop recorded completely" if complete else "RECORDING INCOMPLETE") + none)
         record(f"`aqm run --loops {k}`: loop steps / wall s, all loops", med(rate), "steps/s", None,
                higher_is_better=True,
-               note=f"median of {len(runs)} rounds ({spread(rate)}); {med(cpu):.3f} ms CPU per loop step; "
-                    + ("every loop recorded completely" if complete else "RECORDING INCOMPLETE"),
+               note=f"median of {windows} rounds ({spread(rate)}); {_num(med(cpu), '.3f')} ms CPU per "
+                    f"loop step; " + ("every loop recorded completely" if complete else "RECORDING INCOMPLETE")
+                    + none,
                bench="loop")
     if args.json:
         args.json.write_text(json.dumps({"rounds": rounds, "loops": loops}, default=str))

@@ -102,11 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     started = datetime.datetime.now(datetime.timezone.utc)
     before = machine()
     status = 0
+    failed = []
     for script in scripts:
         print(f"\n### {script.name}", flush=True)
         rc = subprocess.call([sys.executable, str(script)], env=env)
         if rc != 0:
             print(f"{script.name} failed with status {rc}", flush=True)
+            failed.append(f"{script.name} (status {rc}: its figures after the failure are missing)")
             status = 1
     rows = [json.loads(line) for line in Path(rows_path).read_text().splitlines() if line.strip()]
     os.unlink(rows_path)
@@ -118,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"- machine at the start: {before}",
         f"- machine at the end: {after}",
+        *([f"- failed: {'; '.join(failed)}"] if failed else []),
         "",
         table(rows),
     ])

@@ -523,6 +523,17 @@ class StackRun:
         a lockstep loop runs a thousand samples a second, so without this wait the
         recording could miss the start of the run.
         """
+        self.await_recorder()
+        if not self.single_process:
+            # the recorder sees a publisher (reader-side match) before that publisher's writer
+            # has matched the recorder's reader; what it sends until then is not delivered to
+            # the recorder (volatile QoS), so the writers get a moment to catch up
+            time.sleep(WRITER_MATCH_GRACE)
+        self.unpause()
+
+    def await_recorder(self) -> None:
+        """Wait until the recorder is matched with every loop publisher (and a holding tuner
+        with the telemetry); RunFailed after ``startup_timeout``."""
         deadline = time.monotonic() + self.startup_timeout
         # a holding tuner must see the telemetry from sample 0 on (its subscription and the
         # recorder's: two subscribers)
@@ -535,11 +546,9 @@ class StackRun:
                 raise RunFailed(f"the recorder did not connect to {', '.join(missing)} within "
                                 f"{self.startup_timeout:.0f} s")
             time.sleep(0.01)
-        if not self.single_process:
-            # the recorder sees a publisher (reader-side match) before that publisher's writer
-            # has matched the recorder's reader; what it sends until then is not delivered to
-            # the recorder (volatile QoS), so the writers get a moment to catch up
-            time.sleep(WRITER_MATCH_GRACE)
+
+    def unpause(self) -> None:
+        """Let the plant go (its first sample follows at once in lockstep)."""
         # part of the start-up: with `--loops 10` (30 node processes starting on 2 cores) a
         # plant's parameter service took longer than 15 s to answer
         outcome = self.set_parameters(PLANT_NODE, {"paused": False}, timeout=self.startup_timeout)
@@ -676,8 +685,9 @@ class StackRun:
 
 def run_loops(runs: Sequence[StackRun]) -> list[RunOutcome]:
     """Run several loops (each its :class:`StackRun`, one shared :class:`Session`) side by
-    side from this thread: every loop's nodes start at once, each plant is released once
-    its design is pushed, the run ends when every plant has ended."""
+    side from this thread: every loop's nodes start at once, the plants are released
+    together once every design is pushed and every loop is recorded, the run ends when
+    every plant has ended."""
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
     session = runs[0].session if runs else None
@@ -686,8 +696,30 @@ def run_loops(runs: Sequence[StackRun]) -> list[RunOutcome]:
             run.start()
         for run in runs:
             run.wait_for_design()
+        # every loop matched first, then every plant let go at once, each from a thread of its
+        # own: released one after the other, the later ones started behind loops already
+        # running, and a loop of 2,000 samples alone could end before the tenth had started
+        # (no stretch in which all of `--loops 10` ran)
         for run in runs:
-            run.release()
+            run.await_recorder()
+            run.ros.parameter_client(run._fq(PLANT_NODE))
+        if not all(run.single_process for run in runs):
+            time.sleep(WRITER_MATCH_GRACE)
+        failed: list[BaseException] = []
+
+        def unpause(run: StackRun) -> None:
+            try:
+                run.unpause()
+            except BaseException as exc:  # noqa: BLE001 - raised below, in this thread
+                failed.append(exc)
+        threads = [threading.Thread(target=unpause, args=(run,), name=f"unpause{run.namespace}")
+                   for run in runs]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if failed:
+            raise failed[0]
         running = list(runs)
         while running:
             running = [run for run in running if run.step()]
