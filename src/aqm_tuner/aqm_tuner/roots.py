@@ -109,11 +109,7 @@ class QuasiPolynomial:
 
     def derivative(self, s):
         """chi'(s) = sum_k (p_k'(s) - h_k p_k(s)) exp(-s h_k)."""
-        s = np.asarray(s, dtype=complex)
-        out = np.zeros_like(s)
-        for h, c, dc, _ in self._derivative_terms:
-            out = out + (np.polyval(dc, s) - h * np.polyval(c, s)) * np.exp(-h * s)
-        return out
+        return self.derivative_from(s, self.value_and_terms(s)[1])
 
     def magnitude(self, s):
         """sum_k sum_i |c_{k,i}| |s|^i |exp(-s h_k)|: the size of chi's terms at s, the
