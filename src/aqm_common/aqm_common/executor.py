@@ -170,12 +170,11 @@ class LoopExecutor(SingleThreadedExecutor):
         self._spin_lock = threading.RLock()
 
     # ------------------------------------------------------------------ the wait set
-    def _current_plan(self) -> _Plan:
+    def _current_plan(self, now: float) -> _Plan:
         """The plan, checked against the nodes' entities after a wake of the executor (every
         rclpy node wakes its executor when it makes or destroys an entity, and the executor
         wakes when a node is added or removed) and at least every :data:`PLAN_CHECK_PERIOD` s."""
         plan = self._plan
-        now = time.monotonic()
         if plan is None or self._plan_stale or now - self._plan_checked >= PLAN_CHECK_PERIOD:
             nodes = self.get_nodes()
             key = tuple((n, tuple(n._subscriptions), tuple(n._timers), tuple(n._clients),
@@ -198,9 +197,9 @@ class LoopExecutor(SingleThreadedExecutor):
         """
         if self._is_shutdown:
             raise ShutdownException()
-        plan = self._current_plan()
-        ws = plan.wait_set
         now = time.monotonic()
+        plan = self._current_plan(now)
+        ws = plan.wait_set
         events = now - self._events_waited >= EVENTS_PERIOD
         services = events or now - self._services_waited >= SERVICES_PERIOD
         timeout = -1 if timeout_sec is None or timeout_sec < 0 else timeout_sec
