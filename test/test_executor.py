@@ -177,12 +177,13 @@ def test_services_and_new_entities_while_a_stream_keeps_it_busy(spun):
     assert not errors
 
 
-def test_the_context_shut_down_ends_spin(context):
-    """A context shut down elsewhere wakes the executor: spin ends (as rclpy's, with
-    ExternalShutdownException or by returning), also while a timer keeps it busy."""
+def busy_spin(context, name: str):
+    """(executor, node, thread, ended): a node with a 1 ms timer (the executor stays busy)
+    spun in a thread; ``ended`` gets how spin ended ("returned", or "external" for rclpy's
+    ExternalShutdownException)."""
     from rclpy.executors import ExternalShutdownException
 
-    node = rclpy.create_node("exec_ctx", context=context)
+    node = rclpy.create_node(name, context=context)
     node.create_timer(0.001, lambda: None)
     ex = LoopExecutor(context=context)
     ex.add_node(node)
@@ -197,10 +198,38 @@ def test_the_context_shut_down_ends_spin(context):
     thread = threading.Thread(target=spin, daemon=True)
     thread.start()
     time.sleep(0.2)
+    return ex, node, thread, ended
+
+
+def test_the_context_shut_down_ends_spin(context):
+    """A context shut down elsewhere wakes the executor: spin ends (as rclpy's, with
+    ExternalShutdownException or by returning), also while a timer keeps it busy."""
+    ex, _node, thread, ended = busy_spin(context, "exec_ctx")
     rclpy.shutdown(context=context)
     thread.join(5)
     assert not thread.is_alive() and ended
     ex.shutdown()
+
+
+@pytest.mark.parametrize("signal_first", [True, False], ids=["after-the-signal-guard", "no-wake"])
+def test_a_context_shut_down_without_a_wake_ends_spin(context, signal_first):
+    """What rclpy's signal handler does on SIGINT/SIGTERM (signal_handler.cpp, Jazzy): it
+    triggers the executors' signal guard conditions and then shuts the contexts down at the
+    rcl level, which calls no on_shutdown callback, so nothing wakes the executor after the
+    shutdown. Before the fix a node's executor that had taken the guard's wake while the
+    context was still valid spun on (a SIGTERMed tuner was still spinning 10 s later, 2 of
+    101 stops, bench/bench_kill.py). Reproduced: the guard (or nothing), a wait that sees
+    the context valid, then the rcl-level shutdown; spin must end, with a timer keeping
+    the executor busy."""
+    ex, node, thread, ended = busy_spin(context, "exec_signal")
+    if signal_first:
+        ex._sigint_gc.trigger()
+        time.sleep(0.1)           # the executor takes the wake; the context is still valid
+    context.handle.shutdown()     # rclpy::shutdown_contexts: rcl_shutdown, no callbacks
+    thread.join(5)
+    assert not thread.is_alive() and ended
+    ex.shutdown()
+    node.destroy_node()
 
 
 def test_shutdown_from_another_thread_ends_spin(context):

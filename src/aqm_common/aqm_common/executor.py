@@ -67,8 +67,14 @@ EVENTS_PERIOD = 0.1
 #: service) are in one wait of every this long (see LoopExecutor._wait)
 SERVICES_PERIOD = 0.01
 #: [s] the plan (entities, wait set) is checked against the nodes at least every this long,
-#: also without a wake of the executor (see LoopExecutor._current_plan)
+#: also without a wake of the executor (see LoopExecutor._current_plan), and so is the
+#: context
 PLAN_CHECK_PERIOD = 1.0
+#: [s] after a wait that saw the SIGINT/SIGTERM guard condition, every wait checks the
+#: context for this long: rclpy's signal handler triggers that guard condition first and
+#: shuts the contexts down after it, at the rcl level, without the wake of the context's
+#: on_shutdown callbacks (rclpy/src/rclpy/signal_handler.cpp, Jazzy)
+SIGNAL_WATCH = 1.0
 
 
 def _timeout_nsec(timeout_sec) -> int:
@@ -80,9 +86,10 @@ def _timeout_nsec(timeout_sec) -> int:
 class _Plan:
     """The entities of one set of nodes and the wait set that holds them."""
 
-    __slots__ = ("key", "wait_set", "handles", "service_handles", "sub_handles", "client_handles",
-                 "timer_handles", "guard_handles", "wake_pointers", "subs", "timers", "clients",
-                 "services", "guards", "waitables", "order", "index", "node_guards")
+    __slots__ = ("key", "wait_set", "handles", "service_handles", "sub_handles",
+                 "client_handles", "timer_handles", "guard_handles", "wake_pointers",
+                 "signal_pointer", "subs", "timers", "clients", "services", "guards", "waitables",
+                 "order", "index", "node_guards")
 
     def __init__(self, key, executor: "LoopExecutor", nodes) -> None:
         self.key = key
@@ -118,6 +125,7 @@ class _Plan:
         #: removed, the context shut down, ``shutdown()``) and its SIGINT guard condition
         self.wake_pointers = frozenset((executor._guard.handle.pointer,
                                         executor._sigint_gc.handle.pointer))
+        self.signal_pointer = executor._sigint_gc.handle.pointer
         #: per node, in rclpy's order: (kind, pointer kind, entity, node)
         self.order = []
         for node in nodes:
@@ -162,6 +170,8 @@ class LoopExecutor(SingleThreadedExecutor):
         #: set when a wait saw the executor woken: the next wait checks the plan
         self._plan_stale = True
         self._plan_checked = -float("inf")
+        #: when a wait last saw the SIGINT/SIGTERM guard condition (see SIGNAL_WATCH)
+        self._signal_seen = -float("inf")
         self._num_threads = num_threads
         self._pool: ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
@@ -198,6 +208,11 @@ class LoopExecutor(SingleThreadedExecutor):
         if self._is_shutdown:
             raise ShutdownException()
         now = time.monotonic()
+        # the context, when the plan is due for its check and for a while after a signal:
+        # a shut-down context does not always wake the executor (SIGNAL_WATCH)
+        if ((self._plan_stale or now - self._plan_checked >= PLAN_CHECK_PERIOD
+             or now - self._signal_seen < SIGNAL_WATCH) and not self.context.ok()):
+            raise ExternalShutdownException()
         plan = self._current_plan(now)
         ws = plan.wait_set
         events = now - self._events_waited >= EVENTS_PERIOD
@@ -256,6 +271,8 @@ class LoopExecutor(SingleThreadedExecutor):
             if not plan.wake_pointers.isdisjoint(guards_ready):
                 # woken: entities may have changed, the context may have been shut down
                 self._plan_stale = True
+                if plan.signal_pointer in guards_ready:
+                    self._signal_seen = time.monotonic()
                 if not self.context.ok():
                     raise ExternalShutdownException()
             hits = []
@@ -288,9 +305,10 @@ class LoopExecutor(SingleThreadedExecutor):
 
     # ------------------------------------------------------------------ running
     def spin(self) -> None:
-        """rclpy's ``spin`` without its ``context.ok()`` before every callback: a shut-down
-        context wakes the executor, and the wait that sees the wake raises
-        ``ExternalShutdownException`` (as rclpy's wait does)."""
+        """rclpy's ``spin`` without its ``context.ok()`` before every callback: the waits
+        check the context (after a wake, at least every :data:`PLAN_CHECK_PERIOD`, and at
+        every wait for :data:`SIGNAL_WATCH` after a signal) and raise
+        ``ExternalShutdownException`` once it is shut down (as rclpy's wait does)."""
         if not self.context.ok():
             return
         while not self._is_shutdown:
