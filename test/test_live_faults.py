@@ -370,11 +370,18 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
     #    controller runs on the plant's clock); the plant's own stall is no miss, but answers
     #    its stopped reader dropped come with the writer's next heartbeat, so a few samples
     #    right after it can miss (as after a cut link, docs/stack.md); the other misses are
-    #    the controller's restart
+    #    the controller's restart, and at most two in the tuner's (its kill at 18 s; its new
+    #    process starts while the plant holds at 22 s for the 50 retunes): a process SIGKILLed
+    #    while it holds a lock of Fast DDS's shared-memory transport stalls every send of the
+    #    other participants for 1 s and then up to 2 s more, and a stall of the controller
+    #    alone is a miss of the plant's (docs/stack.md, "A killed node and the others' sends",
+    #    measured with bench/bench_kill.py)
     assert column(first, "failsafe_entries").max() == 0.0
     misses = column(tel[0], "lockstep_misses")
     t_miss = t1[1:][np.diff(misses) > 0]
-    assert t_miss.size >= 1 and np.all(((t_miss >= 27.0) & (t_miss < 28.0)) | (t_miss >= 31.0)), t_miss
+    at_tuner = (t_miss >= 18.0) & (t_miss < 23.0)
+    assert np.count_nonzero(at_tuner) <= 2, t_miss
+    assert t_miss.size >= 1 and np.all(at_tuner | ((t_miss >= 27.0) & (t_miss < 28.0)) | (t_miss >= 31.0)), t_miss
     assert np.any(t_miss >= 31.0)
 
     # 6. the controller's restart: it took over from the plant's p in force
