@@ -1,7 +1,7 @@
 """A node killed on a live loop: how long the other nodes' sends stall, and the misses it costs.
 
 Runs the paper's example as a lockstep loop (``config/paper_example.yaml``) and, every
-``--every`` simulated seconds, stops one node process (``--node``, the tuner by default)
+``--every`` simulated seconds, stops the tuner's process
 with ``--signals`` (``kill``: SIGKILL, as a crash; ``term``: SIGTERM, a clean exit), starts
 it again ``--down`` wall seconds later, lets it run (its first log line, then ``--up``
 wall seconds: a stop must find the node running, not still importing), and reads the
@@ -40,7 +40,8 @@ import numpy as np
 
 from aqm_common.rosenv import choose_domain_id, in_private_netns, ros_environment
 
-NODES = ("aqm_tuner", "aqm_pid_controller")
+#: the node stopped: the tuner (the controller or the plant down would miss answers anyway)
+NODE = "aqm_tuner"
 SIGNALS = {"kill": signal.SIGKILL, "term": signal.SIGTERM}
 TRANSPORTS = ("default", "udp")
 #: the node processes on UDPv4 only (inside the private namespace: see the docstring)
@@ -48,9 +49,9 @@ UDP_ONLY = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPOR
             "ROS_STATIC_PEERS": "127.0.0.1"}
 
 
-def one_run(tmp: Path, domain_id: int, node: str, sig: str, transport: str, kills: int,
+def one_run(tmp: Path, domain_id: int, sig: str, transport: str, kills: int,
             every: float, down: float, up: float, stall: float) -> dict:
-    """One lockstep run with ``kills`` stops and restarts of ``node``: its stalls and misses."""
+    """One lockstep run with ``kills`` stops and restarts of the tuner: its stalls and misses."""
     from aqm_bringup.orchestrate import Event, StackRun
     from aqm_bringup.stack_config import find_config
 
@@ -62,21 +63,21 @@ def one_run(tmp: Path, domain_id: int, node: str, sig: str, transport: str, kill
     stops: list[float] = []
 
     def action(run) -> str:
-        proc = run.procs[node].proc
+        proc = run.procs[NODE].proc
         stops.append(time.time())
         os.killpg(proc.pid, SIGNALS[sig])
         proc.wait(10)
         time.sleep(down)
-        run.start_process(node)
+        run.start_process(NODE)
         # the next stop must find the node running, not in its start-up: wait for its
         # first log line (written once its node exists), then ``up`` s more
-        log, deadline = run.procs[node].log_path, time.monotonic() + 30.0
+        log, deadline = run.procs[NODE].log_path, time.monotonic() + 30.0
         while time.monotonic() < deadline and not log.read_text(errors="replace").strip():
             time.sleep(0.05)
         time.sleep(up)
         return "restarted"
 
-    events = [Event(every * (k + 1), f"{sig} {node} {k + 1}", action) for k in range(kills)]
+    events = [Event(every * (k + 1), f"{sig} {NODE} {k + 1}", action) for k in range(kills)]
     over = {"aqm_plant": {"duration": duration, "lockstep_timeout": 1.0}}
     run = StackRun(find_config("paper_example.yaml"), out, env, overrides=over, duration=duration,
                    events=events, log=lambda line: None)
@@ -84,7 +85,7 @@ def one_run(tmp: Path, domain_id: int, node: str, sig: str, transport: str, kill
     wall, misses = recorded_samples(outcome.mcap)
     gaps = np.diff(wall)
     long = np.flatnonzero(gaps > stall)
-    return {"transport": transport, "signal": sig, "node": node, "kills": len(stops),
+    return {"transport": transport, "signal": sig, "kills": len(stops),
             "samples": int(wall.size), "misses": int(misses[-1]) if misses.size else 0,
             "stalls": [round(float(gaps[k]), 3) for k in long]}
 
@@ -107,7 +108,6 @@ def recorded_samples(mcap: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--node", default="aqm_tuner", choices=NODES)
     ap.add_argument("--signals", default="kill,term",
                     help="comma-separated: " + ", ".join(SIGNALS))
     ap.add_argument("--transports", default="default,udp",
@@ -143,12 +143,12 @@ def main(argv: list[str] | None = None) -> int:
     configs = [(t, s) for t in transports for s in signals]
     print(f"machine: {os.cpu_count()} cores, load average "
           f"{'/'.join(f'{x:.1f}' for x in os.getloadavg())} at the start; {args.kills} stops of "
-          f"{args.node} per run, every {args.every:g} simulated s, down {args.down:g} s, then up "
+          f"{NODE} per run, every {args.every:g} simulated s, down {args.down:g} s, then up "
           f"{args.up:g} s at least", flush=True)
     runs = []
     for r in range(args.rounds):
         for transport, sig in configs[r % len(configs):] + configs[:r % len(configs)]:
-            got = one_run(tmp, domain_id, args.node, sig, transport, args.kills, args.every,
+            got = one_run(tmp, domain_id, sig, transport, args.kills, args.every,
                           args.down, args.up, args.stall)
             runs.append(got)
             print(f"round {r + 1}: {transport}, SIG{sig.upper()}: {got['kills']} stops, "
