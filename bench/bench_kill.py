@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from aqm_common.rosenv import choose_domain_id, in_private_netns, ros_environment
+from aqm_plant.node import ACK_WAIT
 
 #: the node stopped: the tuner (the controller or the plant down would miss answers anyway)
 NODE = "aqm_tuner"
@@ -79,8 +80,11 @@ def one_run(tmp: Path, domain_id: int, sig: str, transport: str, kills: int,
 
     events = [Event(every * (k + 1), f"{sig} {NODE} {k + 1}", action) for k in range(kills)]
     over = {"aqm_plant": {"duration": duration, "lockstep_timeout": 1.0}}
+    # a SIGKILLed tuner's telemetry reader stays matched until its participant's lease ends
+    # (Fast DDS: 20 s), and the plant at its end waits up to ACK_WAIT (30 s) for every reader's
+    # acknowledgements: the run's own stall timeout (30 s) must outlast that
     run = StackRun(find_config("paper_example.yaml"), out, env, overrides=over, duration=duration,
-                   events=events, log=lambda line: None)
+                   events=events, log=lambda line: None, stall_timeout=ACK_WAIT + 30.0)
     outcome = run.run()
     wall, misses = recorded_samples(outcome.mcap)
     gaps = np.diff(wall)
