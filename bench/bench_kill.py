@@ -97,16 +97,13 @@ def one_run(tmp: Path, domain_id: int, sig: str, transport: str, kills: int,
 def recorded_samples(mcap: Path) -> tuple[np.ndarray, np.ndarray]:
     """The wall times [s] at which the recorder received each plant sample (telemetry), and
     the plant's ``lockstep_misses`` in each."""
-    from mcap.reader import make_reader
-
-    from aqm_common.cdr import read_diagnostic_array
+    from aqm_bringup.recorder import read_mcap
+    from aqm_common.interfaces import diagnostic_values
 
     wall, misses = [], []
-    with open(mcap, "rb") as f:
-        for _, _, msg in make_reader(f).iter_messages(topics=["/aqm_plant/telemetry"]):
-            _, _, values = read_diagnostic_array(msg.data)
-            wall.append(msg.log_time / 1e9)
-            misses.append(values["lockstep_misses"])
+    for _, log_time_ns, msg in read_mcap(mcap, ["/aqm_plant/telemetry"]):
+        wall.append(log_time_ns / 1e9)
+        misses.append(diagnostic_values(msg)["lockstep_misses"])
     return np.array(wall), np.array(misses)
 
 

@@ -702,6 +702,8 @@ def run_loops(runs: Sequence[StackRun]) -> list[RunOutcome]:
         # (no stretch in which all of `--loops 10` ran)
         for run in runs:
             run.await_recorder()
+            # the plant's parameter client made here, not by the threads below at once (they
+            # share one node and its dict of clients)
             run.ros.parameter_client(run._fq(PLANT_NODE))
         if not all(run.single_process for run in runs):
             time.sleep(WRITER_MATCH_GRACE)

@@ -183,9 +183,15 @@ class LoopExecutor(SingleThreadedExecutor):
     def _current_plan(self, now: float) -> _Plan:
         """The plan, checked against the nodes' entities after a wake of the executor (every
         rclpy node wakes its executor when it makes or destroys an entity, and the executor
-        wakes when a node is added or removed) and at least every :data:`PLAN_CHECK_PERIOD` s."""
+        wakes when a node is added or removed) and at least every :data:`PLAN_CHECK_PERIOD` s;
+        ``ExternalShutdownException`` when the context is found shut down."""
         plan = self._plan
-        if plan is None or self._plan_stale or now - self._plan_checked >= PLAN_CHECK_PERIOD:
+        due = plan is None or self._plan_stale or now - self._plan_checked >= PLAN_CHECK_PERIOD
+        # the context with the plan, and at every wait for a while after a signal: a shut-down
+        # context does not always wake the executor (SIGNAL_WATCH)
+        if (due or now - self._signal_seen < SIGNAL_WATCH) and not self.context.ok():
+            raise ExternalShutdownException()
+        if due:
             nodes = self.get_nodes()
             key = tuple((n, tuple(n._subscriptions), tuple(n._timers), tuple(n._clients),
                          tuple(n._services), tuple(n._guards), tuple(n.waitables)) for n in nodes)
@@ -208,11 +214,6 @@ class LoopExecutor(SingleThreadedExecutor):
         if self._is_shutdown:
             raise ShutdownException()
         now = time.monotonic()
-        # the context, when the plan is due for its check and for a while after a signal:
-        # a shut-down context does not always wake the executor (SIGNAL_WATCH)
-        if ((self._plan_stale or now - self._plan_checked >= PLAN_CHECK_PERIOD
-             or now - self._signal_seen < SIGNAL_WATCH) and not self.context.ok()):
-            raise ExternalShutdownException()
         plan = self._current_plan(now)
         ws = plan.wait_set
         events = now - self._events_waited >= EVENTS_PERIOD
