@@ -40,6 +40,7 @@ import numpy as np
 
 from aqm_common.rosenv import choose_domain_id, in_private_netns, ros_environment
 from aqm_plant.node import ACK_WAIT
+from aqm_plant.params import TIME_MAX
 
 #: the node stopped: the tuner (the controller or the plant down would miss answers anyway)
 NODE = "aqm_tuner"
@@ -133,14 +134,29 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         ap.error(f"unknown signal or transport {', '.join(bad)}: signals {', '.join(SIGNALS)}, "
                  f"transports {', '.join(TRANSPORTS)}")
-    if args.kills < 1 or not args.every > 0 or args.down < 0 or args.up < 0 or args.rounds < 1:
-        ap.error(f"--kills {args.kills} (>= 1), --every {args.every:g} (> 0), --down {args.down:g} "
-                 f"(>= 0), --up {args.up:g} (>= 0), --rounds {args.rounds} (>= 1)")
+    if not signals or not transports:
+        ap.error(f"--signals {args.signals!r}, --transports {args.transports!r}: at least one "
+                 "of each")
+    wrong = [f"--{name} {value!r} (must be {want})" for name, value, ok, want in (
+        ("kills", args.kills, args.kills >= 1, ">= 1"),
+        ("rounds", args.rounds, args.rounds >= 1, ">= 1"),
+        ("every", args.every, 0 < args.every <= TIME_MAX / (max(args.kills, 1) + 1),
+         f"in (0, {TIME_MAX:g} / (kills + 1)]: the run lasts every x (kills + 1) simulated s"),
+        ("down", args.down, 0 <= args.down <= 60, "in [0, 60] wall s"),
+        ("up", args.up, 0 <= args.up <= 60, "in [0, 60] wall s"),
+        ("stall", args.stall, 0 < args.stall <= 60, "in (0, 60] wall s")) if not ok]
+    if wrong:
+        ap.error("; ".join(wrong))       # NaN fails every comparison, so it lands here too
+    if args.json is not None and not args.json.parent.is_dir():
+        ap.error(f"--json {str(args.json)!r}: the directory {str(args.json.parent)!r} does "
+                 "not exist")
     if "udp" in transports and not in_private_netns():
         ap.error("--transports udp runs discovery with ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET: only "
                  "inside the private network namespace (run this through scripts/isolated)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_kill."))
     domain_id = choose_domain_id()
+    # this process's own participant (the recorder) too: LOCALHOST, the domain, a log dir here
+    os.environ.update(ros_environment(domain_id, str(tmp / "roslog")))
     configs = [(t, s) for t in transports for s in signals]
     print(f"machine: {os.cpu_count()} cores, load average "
           f"{'/'.join(f'{x:.1f}' for x in os.getloadavg())} at the start; {args.kills} stops of "

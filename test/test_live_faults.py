@@ -373,7 +373,7 @@ def test_the_probes_fault_sequence_on_one_lockstep_loop(ros_env, tmp_path):
     #    the controller's restart, and at most two in the tuner's (its kill at 18 s; its new
     #    process starts while the plant holds at 22 s for the 50 retunes): a process SIGKILLed
     #    while it holds a lock of Fast DDS's shared-memory transport stalls every send of the
-    #    other participants for 1 s and then up to 2 s more, and a stall of the controller
+    #    other participants for 1 s and then about 2 s more, and a stall of the controller
     #    alone is a miss of the plant's (docs/stack.md, "A killed node and the others' sends",
     #    measured with bench/bench_kill.py)
     assert column(first, "failsafe_entries").max() == 0.0
